@@ -266,9 +266,9 @@ class _TimedFilter:
         self.inner, self.keep = inner, keep
         self.seconds, self.calls = 0.0, []
 
-    def __call__(self, x, u_ref, region):
+    def __call__(self, x, u_ref, region, lead_time=None):
         start = time.perf_counter()
-        result = self.inner(x, u_ref, region)
+        result = self.inner(x, u_ref, region, lead_time=lead_time)
         self.seconds += time.perf_counter() - start
         if self.keep:
             self.calls.append((x.copy(), u_ref.copy(), region.centre.copy(), np.array(region.half_width),

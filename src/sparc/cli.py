@@ -52,7 +52,12 @@ def _parser() -> argparse.ArgumentParser:
     authors = bench.add_parser("authors", help="the SPARC authors' released benchmark (social-force pedestrians)")
     _common(authors, "sparc-authors")
     authors.add_argument("--pedestrians", default="1,3,5,7,9", help="comma-separated counts (default 1,3,5,7,9)")
-    authors.add_argument("--horizon", type=int, default=10, help="steps of the multi-step regions (1: one-step only)")
+    authors.add_argument("--horizon", type=int, default=15,
+                         help="steps of the multi-step regions of the path filter (default 15)")
+    authors.add_argument("--alphas", default="0.15,0.25,0.5", help="comma-separated alphas (default 0.15,0.25,0.5)")
+    authors.add_argument("--controllers", help="comma-separated controller families (default: "
+                         "reference,vanilla,cbf:paper,path:horizon_agent,path:none; see sparc.experiments."
+                         "CONTROLLER_FAMILIES)")
     authors.set_defaults(handler=_authors)
     sweep.add_parser(sub).set_defaults(handler=sweep.main_from_args)
     return parser
@@ -124,7 +129,12 @@ def _authors(args) -> int:
     from . import experiments
 
     counts = _counts(args.pedestrians, "--pedestrians")
-    config = _config(args).replace(alpha_sweep=(), horizon=args.horizon)
+    try:
+        alphas = tuple(float(a) for a in args.alphas.split(","))
+    except ValueError:
+        raise ValueError(f"--alphas must be comma-separated numbers such as 0.15,0.5; got {args.alphas!r}") from None
+    controllers = experiments.AUTHORS_CONTROLLERS if args.controllers is None else tuple(args.controllers.split(","))
+    config = _config(args).replace(alpha_sweep=(), alphas=alphas, horizon=args.horizon, controllers=controllers)
     _with_executor(args, lambda ex: experiments.run_authors(config, counts, out=args.out, executor=ex))
     if not args.quiet:
         print((args.out / "authors_table.md").read_text())

@@ -22,7 +22,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from ._validation import IncorrectOrderError, ShapeError, as_array, check_alpha, check_choice
+from ._validation import IncorrectOrderError, ShapeError, as_array, check_alpha, check_choice, check_positive_int
 
 __all__ = ["SCORES", "conformal_rank", "conformal_quantile", "ConformalCalibrator", "HorizonCalibrator", "BoxRegion"]
 
@@ -160,17 +160,29 @@ class ConformalCalibrator:
 
 
 class HorizonCalibrator(ConformalCalibrator):
-    """Joint calibration of ``k``-step forecasts (the multi-step regions of a vehicle that brakes).
+    """Calibration of ``k``-step forecasts: the multi-step regions.
 
-    Residuals of mean velocities over ``j = 1..k`` steps, ``(K, T, N, k, 2)``. Score
-    ``R = sup_{t, n, j, c} |e_{t,n,j,c}| / s_{j,c}`` with scales ``s_{j,c}`` (RMS on the training
-    split); the radii ``q s_j`` (``(k, 2)``, m/s) make the boxes ``Y_t + j dt (v_hat_j +- q s_j)``
-    hold every agent's position at every one of the next ``k`` steps, from every step of an
-    episode, with probability ``>= 1 - alpha``.
+    Residuals of mean velocities over ``j = 1..k`` steps, ``(K, T, N, k, 2)``, normalised by
+    scales ``s_{j,c}`` (RMS on the training split); the radii ``q s_j`` (``(k, 2)``, m/s) make
+    the boxes ``Y_t + j dt (v_hat_j +- q s_j)``. Two scores:
+
+    * ``"horizon"`` (whole episode, every agent): ``R = sup_{t, n, j, c} |e_{t,n,j,c}| / s_{j,c}``.
+      The boxes hold every agent at every one of the next ``k`` steps, from every step of an
+      episode, with probability ``>= 1 - alpha``.
+    * ``"horizon_agent"`` (one step, one agent): calibration trajectory ``i`` contributes
+      ``max_{j,c} |e_{t_i,n_i,j,c}| / s_{j,c}`` at one step ``t_i`` drawn uniformly from the
+      steps before its episode finished and one agent ``n_i`` drawn uniformly (from ``seed``),
+      so the ``K`` scores are i.i.d. Guarantee: at a uniformly drawn step of a new episode, a
+      uniformly drawn agent lies in its boxes at every one of the next ``k`` steps with
+      probability ``>= 1 - alpha`` (per agent and step, as a per-sample calibration of each
+      pedestrian claims; not for all agents at once, not for the whole episode).
     """
 
-    def __init__(self):
-        self.score = "horizon"
+    SCORES = ("horizon", "horizon_agent")
+
+    def __init__(self, score: str = "horizon", *, seed: int = 0):
+        self.score = check_choice(score, "score", self.SCORES)
+        self.seed = check_positive_int(seed, "seed", minimum=0)
         self.scales = None
         self.scores = None
 
@@ -188,10 +200,29 @@ class HorizonCalibrator(ConformalCalibrator):
         self.scales = scales
         return self
 
-    def score_trajectories(self, residuals) -> np.ndarray:
+    def score_trajectories(self, residuals, lengths=None) -> np.ndarray:
+        """Scores ``(K,)``; ``lengths: (K,)`` are the steps before each episode finished (for
+        ``"horizon_agent"``; every step counts if None)."""
         if self.scales is None:
             raise IncorrectOrderError("Incorrect method order: call fit before conformalize.")
-        return (np.abs(self._check(residuals, "residuals")) / self.scales).max(axis=(1, 2, 3, 4))
+        e = np.abs(self._check(residuals, "residuals")) / self.scales
+        if self.score == "horizon":
+            return e.max(axis=(1, 2, 3, 4))
+        k, steps, agents = e.shape[:3]
+        if lengths is None:
+            lengths = np.full(k, steps)
+        lengths = as_array(lengths, "lengths", shape=(k,))
+        if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
+            raise ValueError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
+        rng = np.random.default_rng(self.seed)
+        step = np.floor(rng.random(k) * np.minimum(lengths, steps)).astype(int)
+        agent = rng.integers(agents, size=k)
+        return e[np.arange(k), step, agent].max(axis=(1, 2))
+
+    def conformalize(self, cal_residuals, lengths=None) -> "HorizonCalibrator":
+        """Compute and keep the calibration scores (``lengths`` as in :meth:`score_trajectories`)."""
+        self.scores = self.score_trajectories(cal_residuals, lengths)
+        return self
 
     def radius(self, alpha: float, *, on_infinite: str = "inf") -> np.ndarray:
         """Half-widths ``(k, 2)`` in m/s of the mean-velocity boxes at horizons ``1..k``."""
@@ -199,9 +230,12 @@ class HorizonCalibrator(ConformalCalibrator):
             raise IncorrectOrderError("Incorrect method order: call conformalize before radius.")
         return conformal_quantile(self.scores, alpha, on_infinite=on_infinite) * self.scales
 
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "seed": self.seed}
+
     @classmethod
     def from_dict(cls, state: dict) -> "HorizonCalibrator":
-        cal = cls()
+        cal = cls(state["score"], seed=int(state.get("seed", 0)))
         cal.scales = as_array(state["scales"], "scales", ndim=2)
         cal.scores = as_array(state["scores"], "scores", ndim=1)
         return cal
@@ -234,12 +268,14 @@ class BoxRegion:
         return np.all((points >= self.lower) & (points <= self.upper), axis=-1)
 
     def distance(self, p) -> tuple[np.ndarray, np.ndarray]:
-        """Euclidean distance from ``p: (batch, 2)`` to each box, and its gradient in ``p``.
+        """Euclidean distance from ``p: (batch, 2)`` (or one point per box, ``(batch, N, 2)``) to
+        each box, and its gradient in ``p``.
 
         ``d = ||p - clip(p, lower, upper)||``, shape ``(batch, N)``; gradient
         ``(p - clip(p)) / d``, shape ``(batch, N, 2)``, zero inside the box (where ``d = 0``).
         """
-        diff = p[:, None, :] - np.clip(p[:, None, :], self.lower, self.upper)
+        p = p[:, None, :] if p.ndim == 2 else p
+        diff = p - np.clip(p, self.lower, self.upper)
         d = np.hypot(diff[..., 0], diff[..., 1])
         grad = diff / np.where(d > 0, d, 1.0)[..., None]
         return d, grad

@@ -14,7 +14,7 @@ import numpy as np
 from ._validation import as_array, check_alpha
 from .conformal import BoxRegion, ConformalCalibrator
 from .prediction import Predictor
-from .safety import FilterResult, SafetyFilter
+from .safety import FilterResult, PathFilter, SafetyFilter
 
 __all__ = ["Observation", "Action", "Controller", "ReferenceController", "SPARCController"]
 
@@ -31,11 +31,14 @@ class Observation(NamedTuple):
 
 
 class Action(NamedTuple):
-    """``u: (batch, m)``; the region used for each agent (or None); the filter's diagnostics."""
+    """``u: (batch, m)``; the one-step region of each agent (or None); the filter's diagnostics;
+    for multi-step regions, the boxes of every agent at the next ``k`` steps (centre
+    ``(batch, N, k, 2)``, or None)."""
 
     u: np.ndarray
     region: BoxRegion | None = None
     filter: FilterResult | None = None
+    horizon_region: BoxRegion | None = None
 
 
 class Controller(ABC):
@@ -79,16 +82,18 @@ class ReferenceController(Controller):
 
 
 class SPARCController(Controller):
-    """SPARC: predict, grow the prediction by the conformal radius, filter ``u_ref`` by CBF-QP.
+    """SPARC: predict, grow the prediction by the conformal radius, filter ``u_ref``.
 
     Region for agent ``i`` at horizon ``j`` (``j = 1`` for the paper's one-step regions):
     ``Y_t + j dt (v_hat_j + [-R_j, R_j])``, with ``v_hat = predictor(Z window)`` and radius ``R``
     of shape ``(2,)`` or, for a :class:`sparc.prediction.HorizonPredictor`, ``(k, 2)`` (m/s). The
-    filter keeps out of every box; ``action.region`` is the one-step box (for coverage). ``R = 0``
-    is the vanilla CBF on the point prediction.
+    filter (the CBF-QP :class:`sparc.safety.SafetyFilter`, or :class:`sparc.safety.PathFilter`,
+    which is told that box ``j`` holds its agent ``j dt`` ahead) keeps out of every box;
+    ``action.region`` is the one-step box (for coverage). ``R = 0`` is the vanilla CBF on the
+    point prediction.
     """
 
-    def __init__(self, predictor: Predictor, radius, safety_filter: SafetyFilter, dt: float, *,
+    def __init__(self, predictor: Predictor, radius, safety_filter: SafetyFilter | PathFilter, dt: float, *,
                  name: str = "sparc", score: str | None = None, alpha: float | None = None):
         self.predictor = predictor
         horizon = getattr(predictor, "horizon", 1)
@@ -107,10 +112,11 @@ class SPARCController(Controller):
 
     @classmethod
     def calibrated(cls, predictor: Predictor, calibrator: ConformalCalibrator, alpha: float,
-                   safety_filter: SafetyFilter, dt: float) -> "SPARCController":
+                   safety_filter: SafetyFilter | PathFilter, dt: float, *, name: str = "sparc") -> "SPARCController":
         """SPARC(alpha) with the radius of a conformalized calibrator."""
         alpha = check_alpha(alpha)
-        return cls(predictor, calibrator.radius(alpha), safety_filter, dt, score=calibrator.score, alpha=alpha)
+        return cls(predictor, calibrator.radius(alpha), safety_filter, dt, name=name, score=calibrator.score,
+                   alpha=alpha)
 
     @classmethod
     def vanilla(cls, predictor: Predictor, safety_filter: SafetyFilter, dt: float) -> "SPARCController":
@@ -120,12 +126,13 @@ class SPARCController(Controller):
     def act(self, obs):
         if self.horizon == 1:
             region = BoxRegion(obs.y + self.dt * self.predictor.predict(obs.window), self.dt * self.radius[0])
-            result = self.filter(obs.x, obs.u_ref, region)
+            result = self.filter(obs.x, obs.u_ref, region, lead_time=np.full(obs.y.shape[1], self.dt))
             return Action(u=result.u, region=region, filter=result)
         velocity = self.predictor.predict_horizon(obs.window)  # (batch, N, k, 2)
         centre = obs.y[:, :, None, :] + self._steps * velocity
         half = self._steps * self.radius  # (k, 2)
         batch, agents = centre.shape[:2]
         boxes = BoxRegion(centre.reshape(batch, agents * self.horizon, 2), np.tile(half, (agents, 1)))
-        result = self.filter(obs.x, obs.u_ref, boxes)
-        return Action(u=result.u, region=BoxRegion(centre[:, :, 0], half[0]), filter=result)
+        result = self.filter(obs.x, obs.u_ref, boxes, lead_time=np.tile(self._steps[:, 0], agents))
+        return Action(u=result.u, region=BoxRegion(centre[:, :, 0], half[0]), filter=result,
+                      horizon_region=BoxRegion(centre, half))

@@ -24,7 +24,7 @@ from .control import Controller, ReferenceController, SPARCController
 from .data import collect, residuals
 from .metrics import ControllerMetrics, summarise
 from .prediction import HorizonPredictor, MLPPredictor, TrainConfig, load_checkpoint, save_checkpoint, train_mlp
-from .safety import SafetyFilter
+from .safety import PathFilter, SafetyFilter
 from .scenarios import AuthorsScenario, CrosswalkScenario, CrosswalkScenario2D, Scenario
 from .simulation import DEFAULT_SHARD_SIZE, SimulationResult, simulate
 
@@ -62,6 +62,7 @@ class PaperStudyConfig:
     alphas: tuple[float, ...] = (0.15, 0.25, 0.5)
     alpha_sweep: tuple[float, ...] = (0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
     episodes: int = 20_000
+    controllers: tuple[str, ...] | None = None
     shard_size: int = DEFAULT_SHARD_SIZE
     seed: int = 0
     record: int = 200
@@ -81,6 +82,11 @@ class PaperStudyConfig:
                 raise ConfigError(f"PaperStudyConfig.{name} must be > 0; got {getattr(self, name)!r}")
         if self.relative_degree not in (1, 2):
             raise ConfigError(f"PaperStudyConfig.relative_degree must be 1 or 2; got {self.relative_degree!r}")
+        if self.controllers is not None:
+            unknown = set(self.controllers) - set(CONTROLLER_FAMILIES)
+            if unknown or not self.controllers:
+                raise ConfigError(f"PaperStudyConfig.controllers must name some of {list(CONTROLLER_FAMILIES)}; "
+                                  f"got {list(self.controllers)!r}")
 
     @classmethod
     def default(cls, **overrides) -> "PaperStudyConfig":
@@ -122,8 +128,22 @@ class PaperStudyConfig:
     @property
     def scores(self) -> tuple[str, ...]:
         """Score variants this study calibrates: the paper's, the joint one, and with a horizon
-        ``k > 1`` the joint score over the ``k`` steps."""
-        return SCORES + (("horizon",) if self.horizon > 1 else ())
+        ``k > 1`` the two scores over the ``k`` steps (:class:`HorizonCalibrator`)."""
+        return SCORES + (HorizonCalibrator.SCORES if self.horizon > 1 else ())
+
+    @property
+    def families(self) -> tuple[str, ...]:
+        """The controller families this study evaluates (:data:`CONTROLLER_FAMILIES`): those of
+        ``controllers``, or every one that applies (the path filter needs a horizon ``k > 1``
+        and a scalar input)."""
+        if self.controllers is not None:
+            return tuple(self.controllers)
+        out = ("reference", "vanilla", "cbf:paper", "cbf:joint")
+        if self.horizon > 1:
+            out += ("cbf:horizon",)
+            if self.scenario.system.input_dim == 1:
+                out += ("path:horizon", "path:horizon_agent", "path:none")
+        return out
 
     def safety_filter(self) -> SafetyFilter:
         """The CBF-QP filter of this study's scenario and class-K parameters."""
@@ -151,14 +171,37 @@ class StudyResult:
         return self.results
 
 
+#: Controller families a study can evaluate: ``reference`` (the reference control), ``vanilla``
+#: (CBF on the point prediction), ``cbf:SCORE`` (SPARC: CBF-QP on the regions of a score, every
+#: alpha), ``path:SCORE`` (SPARC with :class:`sparc.safety.PathFilter` on the multi-step regions)
+#: and ``path:none`` (the path filter on the point predictions).
+CONTROLLER_FAMILIES = ("reference", "vanilla", "cbf:paper", "cbf:joint", "cbf:horizon", "cbf:horizon_agent",
+                       "path:horizon", "path:horizon_agent", "path:none")
+
+
 def _controllers(config: PaperStudyConfig, predictor: MLPPredictor,
                  calibrators: dict[str, ConformalCalibrator]) -> list[Controller]:
-    scenario = config.scenario
-    filt = config.safety_filter()
+    scenario, families = config.scenario, config.families
     alphas = sorted(set(config.alphas) | set(config.alpha_sweep))
-    out: list[Controller] = [ReferenceController(), SPARCController.vanilla(predictor, filt, scenario.dt)]
-    for score in config.scores:
-        out += [SPARCController.calibrated(predictor, calibrators[score], a, filt, scenario.dt) for a in alphas]
+    cbf = config.safety_filter()
+    path = (PathFilter(system=scenario.system, d_safe=scenario.d_safe)
+            if any(f.startswith("path") for f in families) else None)
+    out: list[Controller] = []
+    for family in families:
+        kind, _, score = family.partition(":")
+        if family == "reference":
+            out.append(ReferenceController())
+        elif family == "vanilla":
+            out.append(SPARCController.vanilla(predictor, cbf, scenario.dt))
+        elif family == "path:none":
+            out.append(SPARCController(predictor, np.zeros((config.horizon, 2)), path, scenario.dt, name="path_point"))
+        else:
+            if score not in calibrators:
+                raise ConfigError(f"controller family {family!r} needs the {score!r} calibration, which a study "
+                                  f"with horizon={config.horizon} does not make")
+            filt = cbf if kind == "cbf" else path
+            out += [SPARCController.calibrated(predictor, calibrators[score], a, filt, scenario.dt,
+                                               name="sparc" if kind == "cbf" else "sparc_path") for a in alphas]
     return out
 
 
@@ -226,7 +269,7 @@ def _config_digest(config: PaperStudyConfig) -> str:
     import json
 
     d = config.to_dict()
-    for key in ("episodes", "figures", "progress", "record", "alphas", "alpha_sweep", "shard_size"):
+    for key in ("episodes", "controllers", "figures", "progress", "record", "alphas", "alpha_sweep", "shard_size"):
         d.pop(key)
     return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()
 
@@ -301,7 +344,9 @@ def _calibrate(config: PaperStudyConfig, predictor, train, cal) -> dict[str, Con
     if config.horizon == 1:
         return {s: ConformalCalibrator(s).fit(train_res).conformalize(cal_res) for s in SCORES}
     out = {s: ConformalCalibrator(s).fit(train_res[..., 0, :]).conformalize(cal_res[..., 0, :]) for s in SCORES}
-    out["horizon"] = HorizonCalibrator().fit(train_res).conformalize(cal_res)
+    lengths = cal.trajectories.length
+    for score in HorizonCalibrator.SCORES:
+        out[score] = HorizonCalibrator(score).fit(train_res).conformalize(cal_res, lengths)
     return out
 
 
@@ -318,7 +363,7 @@ def load_calibration(path, *, scenario: dict, history: int) -> dict[str, Conform
     if content["scenario"] != jsonable(scenario) or content["history"] != history:
         raise FileFormatError(f"calibration {path} was made for another scenario or history length "
                               f"(history {content['history']} vs {history})")
-    return {name: (HorizonCalibrator if name == "horizon" else ConformalCalibrator).from_dict(state)
+    return {name: (HorizonCalibrator if name in HorizonCalibrator.SCORES else ConformalCalibrator).from_dict(state)
             for name, state in content["calibrators"].items()}
 
 
@@ -375,14 +420,23 @@ AUTHORS_TABLE = {1: (17.4, 2.3, 2.4, 3.0, 3.8, 10.51), 3: (42.1, 7.6, 8.5, 9.5, 
                  9: (82.3, 4.3, 6.3, 9.9, 25.3, 4.47)}
 
 
+#: The controllers of the authors' benchmark: the reference ("Random"), the paper's SPARC
+#: (one-step regions, CBF-QP) with and without conformal radius, and SPARC with the path filter
+#: on per-agent multi-step regions, with and without conformal radius.
+AUTHORS_CONTROLLERS = ("reference", "vanilla", "cbf:paper", "path:horizon_agent", "path:none")
+
+
 def run_authors(config: PaperStudyConfig, counts=(1, 3, 5, 7, 9), out: str | Path | None = None, *,
                 executor: Executor | None = None) -> dict:
     """The authors' released benchmark (:class:`AuthorsScenario`, social-force pedestrians) for
     each pedestrian count, beside their reported numbers (:data:`AUTHORS_TABLE`).
 
     Data are collected with reference speeds uniform in ``[0, 15]`` m/s, evaluation uses 15 m/s;
-    everything else is ``config`` (alphas, sizes, episodes). "No conformal" is the vanilla CBF.
+    everything else is ``config`` (alphas, sizes, episodes, horizon, controllers; by default
+    :data:`AUTHORS_CONTROLLERS`). "No conformal" is the radius-0 version of each filter.
     """
+    if config.controllers is None:
+        config = config.replace(controllers=AUTHORS_CONTROLLERS)
     from .report import write_authors_table
 
     out = Path(out) if out is not None else None

@@ -30,7 +30,10 @@ class ControllerMetrics:
 
     ``coverage_step``: fraction of steps whose true next agent positions lay in the regions;
     ``coverage_episode``: fraction of episodes covered at every step (the event the
-    trajectory-level score bounds). ``None`` for controllers without regions.
+    trajectory-level score bounds). ``None`` for controllers without regions. With multi-step
+    regions, ``coverage_horizon``: fraction of steps whose boxes held every agent at each of the
+    next ``k`` steps; ``coverage_horizon_agent``: the same per agent (the event the
+    ``"horizon_agent"`` score bounds); ``None`` otherwise.
     """
 
     name: str
@@ -51,6 +54,8 @@ class ControllerMetrics:
     coverage_episode_ci95: tuple[float, float] | None
     mean_speed: float
     mean_region_area: float | None
+    coverage_horizon: float | None = None
+    coverage_horizon_agent: float | None = None
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -68,6 +73,7 @@ def summarise(result: SimulationResult, reference_rate: float | None = None) -> 
     rate = k / n
     has_region = bool(np.any(s.region_steps > 0))
     episode_covered = int(np.sum(s.covered_steps == s.region_steps)) if has_region else None
+    windows, agents = int(s.horizon_steps.sum()), result.agents
     return ControllerMetrics(
         name=result.controller["name"], score=result.controller["score"], alpha=result.controller["alpha"],
         episodes=n, collisions=k, collision_rate=rate, collision_ci95=clopper_pearson(k, n),
@@ -82,4 +88,6 @@ def summarise(result: SimulationResult, reference_rate: float | None = None) -> 
         coverage_episode_ci95=clopper_pearson(episode_covered, n) if has_region else None,
         mean_speed=float(s.mean_speed.mean()),
         mean_region_area=float(np.nanmean(s.region_area)) if has_region else None,
+        coverage_horizon=float(s.horizon_covered.sum() / windows) if windows else None,
+        coverage_horizon_agent=float(s.horizon_agent_covered.sum() / (windows * agents)) if windows else None,
     )

@@ -149,47 +149,72 @@ def write_pedestrian_table(out: Path, studies: dict, alphas) -> None:
                       "# Collision probability with N pedestrians\n\n" + _markdown(rows, columns))
 
 
-def write_authors_table(out: Path, studies: dict) -> None:
-    """Our numbers beside the authors' released ones: ``authors_table.md`` and ``.csv``."""
+def authors_rows(studies: dict) -> list[dict]:
+    """Rows of the authors' benchmark table, one per pedestrian count (``studies: {N: StudyResult}``).
+
+    "Ours" is SPARC with the path filter on per-agent multi-step regions (``sparc_path``,
+    score ``horizon_agent``) where the study evaluated it, else the paper's one-step SPARC;
+    columns of controllers a study did not evaluate are empty. "Beats theirs": our 95 % upper
+    bound below their rate at an equal or higher mean speed.
+    """
     from .experiments import AUTHORS_TABLE
 
     def cell(m):
-        return f"{_pct(m.collision_rate)} [{_pct(m.collision_ci95[0])}, {_pct(m.collision_ci95[1])}]"
+        return "" if m is None else f"{_pct(m.collision_rate)} [{_pct(m.collision_ci95[0])}, {_pct(m.collision_ci95[1])}]"
 
-    columns = ["pedestrians", "Random ours", "Random theirs", "SPARC 0.15 ours", "SPARC 0.15 theirs",
-               "speed 0.15 ours", "speed 0.15 theirs", "coverage_episode 0.15 ours", "coverage_step 0.15 ours",
-               "SPARC 0.25 ours", "SPARC 0.25 theirs", "SPARC 0.5 ours", "SPARC 0.5 theirs",
-               "no conformal ours", "no conformal theirs", "multi-step 0.15 ours", "speed multi-step 0.15 ours",
-               "coverage_episode multi-step 0.15 ours", "beats theirs at 0.15"]
+    def speed(m):
+        return "" if m is None else f"{m.mean_speed:.2f}"
+
     rows = []
     for n, st in studies.items():
         by = {(m.name, m.score, m.alpha): m for m in st.metrics}
-        ref, van = by[("reference", None, None)], by[("vanilla_cbf", None, None)]
-        s15, s25, s50 = (by[("sparc", "paper", a)] for a in (0.15, 0.25, 0.5))
-        multi = by.get(("sparc", "horizon", 0.15))
+        path = any(k[0] == "sparc_path" for k in by)
+        ours = {a: by.get(("sparc_path", "horizon_agent", a) if path else ("sparc", "paper", a)) for a in (0.15, 0.25, 0.5)}
+        point = by.get(("path_point", None, None) if path else ("vanilla_cbf", None, None))
         theirs = AUTHORS_TABLE.get(n)
-        t = (lambda i: f"{theirs[i]:.2f}" if theirs else "")
+        t = (lambda i: f"{theirs[i]:.2f}" if theirs else "")  # noqa: E731
+        m15 = ours[0.15]
+        beats = ""
+        if m15 is not None and theirs:
+            lower = 100 * m15.collision_ci95[1] < theirs[1]
+            beats = "yes" if lower and m15.mean_speed >= theirs[5] else ("lower rate, slower" if lower else "no")
+        one_step = by.get(("sparc", "paper", 0.15))
+        rows.append({
+            "pedestrians": str(n), "episodes": str(st.metrics[0].episodes),
+            "Random ours": cell(by.get(("reference", None, None))), "Random theirs": t(0),
+            "SPARC 0.15 ours": cell(m15), "SPARC 0.15 theirs": t(1), "speed 0.15 ours": speed(m15),
+            "speed 0.15 theirs": t(5),
+            "coverage agent 0.15 ours": _pct(m15.coverage_horizon_agent) if m15 and path else "",
+            "coverage step 0.15 ours": _pct(m15.coverage_step) if m15 else "",
+            "SPARC 0.25 ours": cell(ours[0.25]), "SPARC 0.25 theirs": t(2),
+            "SPARC 0.5 ours": cell(ours[0.5]), "SPARC 0.5 theirs": t(3),
+            "no conformal ours": cell(point), "no conformal theirs": t(4),
+            "one-step SPARC 0.15 ours": cell(one_step) if path else "",
+            "speed one-step 0.15 ours": speed(one_step) if path else "",
+            "beats theirs at 0.15": beats})
+    return rows
 
-        def verdict(m):
-            if m is None or not theirs:
-                return ""
-            lower = 100 * m.collision_ci95[1] < theirs[1]
-            return "yes" if lower and m.mean_speed >= theirs[5] else ("lower rate, slower" if lower else "no")
 
-        beats = "; ".join(f"{name}: {verdict(m)}" for name, m in (("one-step", s15), ("multi-step", multi)) if m)
-        rows.append({"pedestrians": str(n), "Random ours": cell(ref), "Random theirs": t(0),
-                     "SPARC 0.15 ours": cell(s15), "SPARC 0.15 theirs": t(1),
-                     "speed 0.15 ours": f"{s15.mean_speed:.2f}", "speed 0.15 theirs": t(5),
-                     "coverage_episode 0.15 ours": _pct(s15.coverage_episode),
-                     "coverage_step 0.15 ours": _pct(s15.coverage_step),
-                     "SPARC 0.25 ours": cell(s25), "SPARC 0.25 theirs": t(2), "SPARC 0.5 ours": cell(s50),
-                     "SPARC 0.5 theirs": t(3), "no conformal ours": cell(van), "no conformal theirs": t(4),
-                     "multi-step 0.15 ours": cell(multi) if multi else "",
-                     "speed multi-step 0.15 ours": f"{multi.mean_speed:.2f}" if multi else "",
-                     "coverage_episode multi-step 0.15 ours": _pct(multi.coverage_episode) if multi else "",
-                     "beats theirs at 0.15": beats})
-    _write_csv(out / "authors_table.csv", rows, columns)
-    atomic_write_text(out / "authors_table.md",
-                      "# The authors' benchmark: collision % [95 % CI] and mean speed (m/s), paper score\n\n"
-                      + _markdown(rows, columns)
-                      + "\n'beats theirs': our 95 % upper bound below their rate at an equal or higher mean speed.\n")
+AUTHORS_COLUMNS = ["pedestrians", "episodes", "Random ours", "Random theirs", "SPARC 0.15 ours", "SPARC 0.15 theirs",
+                   "speed 0.15 ours", "speed 0.15 theirs", "coverage agent 0.15 ours", "coverage step 0.15 ours",
+                   "SPARC 0.25 ours", "SPARC 0.25 theirs", "SPARC 0.5 ours", "SPARC 0.5 theirs", "no conformal ours",
+                   "no conformal theirs", "one-step SPARC 0.15 ours", "speed one-step 0.15 ours",
+                   "beats theirs at 0.15"]
+
+AUTHORS_NOTE = """
+Ours: SPARC with the path filter on multi-step regions, each pedestrian's next k steps calibrated
+at alpha (score horizon_agent); no conformal: the same filter on the point predictions; one-step
+SPARC: the paper's CBF-QP on one-step regions (paper score). 'coverage agent': fraction of
+(step, pedestrian) pairs whose next k positions lay in their boxes, in closed loop (the event the
+calibration bounds by 1 - alpha); 'coverage step': fraction of steps whose next positions of
+every pedestrian lay in the one-step boxes. 'beats theirs': our 95 % upper bound below their rate
+at an equal or higher mean speed.
+"""
+
+
+def write_authors_table(out: Path, studies: dict) -> None:
+    """Our numbers beside the authors' released ones: ``authors_table.md`` and ``.csv``."""
+    rows = authors_rows(studies)
+    _write_csv(out / "authors_table.csv", rows, AUTHORS_COLUMNS)
+    atomic_write_text(out / "authors_table.md", "# The authors' benchmark: collision % [95 % CI] and mean speed "
+                      "(m/s)\n\n" + _markdown(rows, AUTHORS_COLUMNS) + AUTHORS_NOTE)

@@ -1,4 +1,4 @@
-"""Control barrier functions of prediction regions and the CBF-QP safety filter.
+"""Control barrier functions of prediction regions, the CBF-QP safety filter, and the path filter.
 
 For each agent, the barrier is the distance from the vehicle to that agent's region minus
 the safe distance, ``h(x) = min_{y in O_hat} ||p(x) - y|| - d_safe`` (paper eq. 19), and the
@@ -6,7 +6,9 @@ filter solves, batched over episodes,
 
     ``min_u ||u - u_ref||^2   s.t.   Lf h(x) + Lg h(x) u >= -beta(h(x)),   u_min <= u <= u_max``
 
-with the linear class-K function ``beta(h) = gamma * h`` (paper eqs. 13-16).
+with the linear class-K function ``beta(h) = gamma * h`` (paper eqs. 13-16). The CBF constrains
+the present state; :class:`PathFilter` instead keeps the vehicle's path over a horizon clear of
+regions predicted for later times (multi-step regions and a scalar input).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from .conformal import BoxRegion
 from .systems import ControlAffineSystem
 
 __all__ = ["BarrierValue", "region_barrier", "QPSolution", "solve_cbf_qp", "solve_qp_daqp", "SafetyFilter",
-           "FilterResult"]
+           "FilterResult", "PathFilter", "excluded_interval", "closest_allowed"]
 
 
 class BarrierValue(NamedTuple):
@@ -242,8 +244,11 @@ class SafetyFilter:
               + self.gamma * self.gamma2 * h)
         return h, np.einsum("bkp,bpm->bkm", n, a1), b
 
-    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion) -> FilterResult:
-        """Filter ``u_ref: (batch, m)`` at states ``x: (batch, n)`` against ``region`` (N boxes)."""
+    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time=None) -> FilterResult:
+        """Filter ``u_ref: (batch, m)`` at states ``x: (batch, n)`` against ``region`` (N boxes).
+
+        ``lead_time`` (when each box holds its agent) is not used: the barrier treats every box
+        as an obstacle now."""
         lo, hi = self.system.u_min, self.system.u_max
         with np.errstate(invalid="ignore"):
             h, A, b = self.constraints(x, region)
@@ -263,3 +268,161 @@ class SafetyFilter:
         changed = np.abs(u - np.clip(u_ref, lo, hi)) > 1e-9 * (1.0 + np.abs(u))  # solver rounding is no change
         active = ~ok | np.any(changed, axis=1)
         return FilterResult(u=u, h=h, active=active, feasible=sol.feasible & ~fault, fault=fault)
+
+
+def _slab(r, w, extent):
+    """Open interval of ``u`` with ``|r + u w| < extent`` (all or nothing where ``w = 0``)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-extent - r) / w, (extent - r) / w
+    moving, inside = w != 0, np.abs(r) < extent
+    return (np.where(moving, np.minimum(t1, t2), np.where(inside, -np.inf, np.inf)),
+            np.where(moving, np.maximum(t1, t2), np.where(inside, np.inf, -np.inf)))
+
+
+def excluded_interval(q, w, centre, half_width, d):
+    """The open interval ``(lo, hi)`` of ``u`` for which ``q + u w`` is closer than ``d`` to a box.
+
+    ``q, w, centre: (batch, K, 2)``, ``half_width`` broadcasting to them, ``d`` to ``(batch, K)``;
+    returns ``lo, hi: (batch, K)``, ``lo = hi = +inf`` where no ``u`` is excluded. The points
+    closer than ``d`` form the box grown by ``d``: the union of the box widened by ``d`` along
+    ``x``, the box widened along ``y`` and the four discs of radius ``d`` at its corners. That
+    union is convex, so its trace on the line is the hull of the pieces' intervals.
+    """
+    d = np.asarray(d, dtype=float)
+    half_width = np.asarray(half_width, dtype=float)
+    rx, ry = q[..., 0] - centre[..., 0], q[..., 1] - centre[..., 1]
+    wx, wy, hx, hy = w[..., 0], w[..., 1], half_width[..., 0], half_width[..., 1]
+    shape = np.broadcast_shapes(rx.shape, hx.shape, d.shape)
+    lo, hi = np.full(shape, np.inf), np.full(shape, -np.inf)
+
+    def add(a, b):  # the hull of the pieces met so far and (a, b), if not empty
+        nonlocal lo, hi
+        met = a < b
+        lo, hi = np.where(met, np.minimum(lo, a), lo), np.where(met, np.maximum(hi, b), hi)
+
+    for ex, ey in ((hx + d, hy), (hx, hy + d)):  # the two widened boxes
+        (ax, bx), (ay, by) = _slab(rx, wx, ex), _slab(ry, wy, ey)
+        add(np.maximum(ax, ay), np.minimum(bx, by))
+    a = wx * wx + wy * wy
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):  # |q + u w - corner| < d: a quadratic in u
+        cx, cy = rx - sx * hx, ry - sy * hy
+        b, c = wx * cx + wy * cy, cx * cx + cy * cy - d * d
+        with np.errstate(divide="ignore", invalid="ignore"):
+            root = np.sqrt(np.maximum(b * b - a * c, 0.0)) / a
+            mid = -b / a
+        moving = a > 0
+        hit = np.where(moving, b * b - a * c > 0, c < 0)
+        add(np.where(hit, np.where(moving, mid - root, -np.inf), np.inf),
+            np.where(hit, np.where(moving, mid + root, np.inf), -np.inf))
+    none = ~(lo < hi)
+    return np.where(none, np.inf, lo), np.where(none, np.inf, hi)
+
+
+def closest_allowed(u, lower, upper, lo, hi):
+    """The point of ``[lower, upper]`` outside every open interval ``(lo_k, hi_k)`` closest to ``u``.
+
+    ``u: (batch,)``, scalar bounds, ``lo, hi: (batch, K)``. Returns ``u*`` and ``feasible``,
+    each ``(batch,)``. Exact: sorted by ``lo``, the intervals merge into disjoint components;
+    ``clip(u)`` is kept if it lies in none, else the nearer admissible end of the component holding
+    it (the lower one on a tie); no admissible end means infeasible (``u*`` is ``clip(u)`` there).
+    """
+    u = np.clip(u, lower, upper)
+    order = np.argsort(lo, axis=1)
+    lo_s, hi_s = np.take_along_axis(lo, order, axis=1), np.take_along_axis(hi, order, axis=1)
+    reach = np.maximum.accumulate(hi_s, axis=1)  # the highest end so far
+    k = lo.shape[1]
+    start = np.ones(lo_s.shape, bool)
+    start[:, 1:] = lo_s[:, 1:] >= reach[:, :-1]  # a gap (or a shared end point) before interval i
+    index = np.where(start, np.arange(k), k)
+    next_start = np.concatenate([np.minimum.accumulate(index[:, ::-1], axis=1)[:, ::-1][:, 1:],
+                                 np.full((len(u), 1), k)], axis=1)
+    end = np.take_along_axis(reach, next_start - 1, axis=1)  # a component's upper end, at its start
+    holds = start & (lo_s < u[:, None]) & (u[:, None] < end)
+    left = np.where(holds, lo_s, -np.inf).max(axis=1)
+    right = np.where(holds, end, np.inf).min(axis=1)
+    excluded = holds.any(axis=1)
+    ok_left, ok_right = left >= lower, right <= upper
+    pick = np.where(ok_left & ok_right, np.where(u - left <= right - u, left, right), np.where(ok_left, left, right))
+    feasible = ~excluded | ok_left | ok_right
+    return np.where(excluded & feasible, pick, u), feasible
+
+
+@dataclass(frozen=True, kw_only=True)
+class PathFilter:
+    """Keeps the vehicle's path with its input held ``d_safe`` away from each region at the time it holds its agent.
+
+    Box ``k`` of the region holds an agent at ``t + tau_k`` (its ``lead_time``). With the scalar
+    input ``u`` held, the vehicle's planar velocity ``v(x, u) = v0 + v1 u`` puts it at
+    ``p(x) + tau v(x, u)`` at ``t + tau``, and the filter solves
+
+        ``min_u |u - u_ref|   s.t.   dist(p(x) + tau_k v(x, u), B_k) >= d_safe  for every k,   u_min <= u <= u_max``
+
+    Every box excludes one open interval of ``u`` (:func:`excluded_interval`); the minimiser is
+    exact (:func:`closest_allowed`). Waiting short of a crossing and passing it before an agent
+    arrives are both admissible; stopping where an agent will walk into the vehicle is not,
+    which a barrier on the present state allows (the stopped-vehicle collisions of the one-step
+    SPARC). Where no admissible input keeps ``d_safe``, the input keeping the largest margin
+    ``d < d_safe`` (bisection, to ``d_safe / 2**bisections``) is applied and the step is flagged
+    infeasible; where even ``d = 0`` admits none, or an input is not finite, the system's
+    fallback control.
+
+    The path is exact for vehicles whose planar velocity is constant under a held input (the
+    road vehicle); for others it extrapolates the present velocity along a straight line.
+    """
+
+    system: ControlAffineSystem
+    d_safe: float
+    bisections: int = 8
+
+    def __post_init__(self):
+        check_positive(self.d_safe, "d_safe", allow_zero=True)
+        if self.system.input_dim != 1:
+            raise ValueError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
+                             f"input_dim={self.system.input_dim}")
+        if isinstance(self.bisections, bool) or not isinstance(self.bisections, int) or self.bisections < 0:
+            raise ValueError(f"bisections must be an int >= 0; got {self.bisections!r}")
+
+    def path(self, x: np.ndarray, lead_time: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The vehicle's position at each lead time as ``q + u w``: ``q, w: (batch, K, 2)``."""
+        v0 = self.system.velocity(x, np.zeros((len(x), 1)))
+        v1 = self.system.velocity(x, np.ones((len(x), 1))) - v0
+        tau = lead_time[None, :, None]
+        return self.system.position(x)[:, None, :] + tau * v0[:, None, :], tau * v1[:, None, :]
+
+    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time) -> FilterResult:
+        """Filter ``u_ref: (batch, 1)`` at ``x: (batch, n)`` against ``region`` (K boxes) holding
+        their agents ``lead_time: (K,)`` seconds ahead. ``h: (batch, K)``: the path's clearance
+        minus ``d_safe``."""
+        lead_time = np.asarray(lead_time, dtype=float)
+        centre = region.centre
+        if lead_time.shape != (centre.shape[1],) or not np.all(lead_time > 0):
+            raise ValueError(f"lead_time must be {centre.shape[1]} positive times (one per box); got {lead_time!r}")
+        lower, upper = float(self.system.u_min[0]), float(self.system.u_max[0])
+        half = np.broadcast_to(region.half_width, centre.shape)
+        fault = ~np.isfinite(x.sum(axis=1) + u_ref[:, 0] + centre.sum(axis=(1, 2)) + half.sum(axis=(1, 2)))
+        centre, half = np.where(fault[:, None, None], 0.0, centre), np.where(fault[:, None, None], 0.0, half)
+        ur = np.where(fault, 0.0, u_ref[:, 0])
+        q, w = self.path(np.where(fault[:, None], 0.0, x), lead_time)
+        u, feasible = closest_allowed(ur, lower, upper, *excluded_interval(q, w, centre, half, self.d_safe))
+        rows = np.flatnonzero(~feasible & ~fault)
+        if len(rows):  # the largest margin some admissible input keeps
+            u[rows] = self._largest_margin(q[rows], w[rows], centre[rows], half[rows], ur[rows], lower, upper)
+        fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))[:, 0]
+        u = np.where(fault | np.isnan(u), fallback, u)
+        d, _ = BoxRegion(centre, half).distance(q + u[:, None, None] * w)
+        changed = np.abs(u - np.clip(ur, lower, upper)) > 1e-9 * (1.0 + np.abs(u))
+        ok = feasible & ~fault
+        return FilterResult(u=u[:, None], h=d - self.d_safe, active=~ok | changed, feasible=ok, fault=fault)
+
+    def _largest_margin(self, q, w, centre, half, u_ref, lower, upper):
+        """Bisection on the margin ``d`` in ``[0, d_safe]``: the input of the largest feasible
+        ``d`` found, NaN where even ``d = 0`` is infeasible."""
+        below, above = np.zeros(len(u_ref)), np.full(len(u_ref), float(self.d_safe))
+        u, ok = closest_allowed(u_ref, lower, upper, *excluded_interval(q, w, centre, half, np.zeros((len(q), 1))))
+        best = np.where(ok, u, np.nan)
+        for _ in range(self.bisections):
+            mid = 0.5 * (below + above)
+            u, ok = closest_allowed(u_ref, lower, upper, *excluded_interval(q, w, centre, half, mid[:, None]))
+            best = np.where(ok, u, best)
+            below, above = np.where(ok, mid, below), np.where(ok, above, mid)
+        return best

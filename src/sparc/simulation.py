@@ -81,7 +81,10 @@ class EpisodeSummary:
     steps with a region. ``infeasible_steps``: QP infeasible or faulty (fallback used);
     ``fault_steps``: of those, steps whose filter inputs were not finite. ``length``: steps
     before the scenario declared the episode finished; ``mean_speed`` is over those steps, and
-    nothing is counted after them.
+    nothing is counted after them. For multi-step regions (``action.horizon_region``, ``k``
+    boxes per agent): ``horizon_steps`` counts steps whose next ``k`` positions were all
+    simulated, ``horizon_covered`` those where every agent lay in its box at each of the ``k``
+    steps, ``horizon_agent_covered`` the agents that did (summed over those steps).
     """
 
     collision_step: np.ndarray
@@ -96,6 +99,9 @@ class EpisodeSummary:
     mean_speed: np.ndarray
     region_area: np.ndarray
     length: np.ndarray
+    horizon_steps: np.ndarray
+    horizon_covered: np.ndarray
+    horizon_agent_covered: np.ndarray
 
     @property
     def collided(self) -> np.ndarray:
@@ -108,7 +114,8 @@ class EpisodeSummary:
 
 @dataclass
 class SimulationResult:
-    """Closed-loop results of one controller: its description, summaries and recorded episodes."""
+    """Closed-loop results of one controller: its description, summaries, recorded episodes and
+    the number of agents of its scenario."""
 
     controller: dict
     episodes: int
@@ -117,6 +124,7 @@ class SimulationResult:
     summary: EpisodeSummary
     trajectories: Trajectories | None = None
     seconds: float = field(default=0.0)
+    agents: int = 1
 
 
 def shard_seeds(seed: int, episodes: int, shard_size: int) -> list[tuple[np.random.SeedSequence, int]]:
@@ -148,6 +156,8 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     speed_sum = np.zeros(batch)
     area_sum = np.zeros(batch)
     live_steps = np.zeros(batch, np.int64)
+    horizon_steps, horizon_covered, horizon_agent_covered = (np.zeros(batch, np.int64) for _ in range(3))
+    pending = []  # multi-step regions still waiting for positions: [region, next lead j, inside so far, live]
     rec = None
     if record:
         m = system.input_dim
@@ -183,6 +193,17 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
             regions += live
             covered_hit[new] = inside[new]
             area_sum += np.broadcast_to(action.region.area(), y.shape[:2]).sum(axis=1) * live
+        if action.horizon_region is not None:
+            pending.append([action.horizon_region, 0, np.ones(y.shape[:2], bool), live])
+        for item in pending:  # y_next is the position lead j + 1 steps after item's region was made
+            region, j = item[0], item[1]
+            item[2] &= np.all((y_next >= region.lower[:, :, j]) & (y_next <= region.upper[:, :, j]), axis=-1)
+            item[1] += 1
+        while pending and pending[0][1] == pending[0][0].centre.shape[2]:
+            _, _, inside_all, was_live = pending.pop(0)
+            horizon_steps += was_live
+            horizon_covered += np.all(inside_all, axis=1) & was_live
+            horizon_agent_covered += inside_all.sum(axis=1) * was_live
         if action.filter is not None:
             bad = ~action.filter.feasible
             infeasible += bad & live
@@ -209,7 +230,8 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
         rec.length[:] = live_steps[:record]
     summary = EpisodeSummary(collision_step, stopped, covered_hit, infeasible_hit, covered, regions,
                              infeasible, faults, active, speed_sum / np.maximum(live_steps, 1),
-                             np.where(regions > 0, area_sum / np.maximum(regions, 1), np.nan), live_steps)
+                             np.where(regions > 0, area_sum / np.maximum(regions, 1), np.nan), live_steps,
+                             horizon_steps, horizon_covered, horizon_agent_covered)
     return summary, rec
 
 
@@ -217,7 +239,7 @@ def _shard_task(scenario, controller, seq, size, keep):
     return _run_shard(scenario, controller, seq, size, keep)
 
 
-SHARD_VERSION = 1
+SHARD_VERSION = 2
 
 
 class ShardStore:
@@ -323,4 +345,4 @@ def simulate(scenario: Scenario, controller: Controller, *, episodes: int, seed:
     return SimulationResult(controller.describe(), episodes, scenario.steps, seed,
                             EpisodeSummary.concatenate([summary for summary, _ in parts]),
                             Trajectories.concatenate(recs) if recs else None,
-                            time.perf_counter() - start)
+                            time.perf_counter() - start, scenario.num_agents)

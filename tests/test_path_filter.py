@@ -1,0 +1,149 @@
+"""The path filter: excluded intervals and the closest allowed input against brute force, closed-form
+crossings, the largest-margin fallback, faults and errors."""
+
+import numpy as np
+import pytest
+
+from sparc.conformal import BoxRegion
+from sparc.safety import PathFilter, closest_allowed, excluded_interval
+from sparc.systems import DoubleIntegrator2D, FunctionalSystem, RoadVehicle1D
+
+
+def _box_distance(points, centre, half):
+    gap = np.maximum(np.abs(points - centre) - half, 0.0)
+    return np.hypot(gap[..., 0], gap[..., 1])
+
+
+def test_excluded_interval_matches_a_dense_grid():
+    rng = np.random.default_rng(0)
+    batch, k = 40, 6
+    q = rng.uniform(-5, 5, (batch, k, 2))
+    w = rng.normal(size=(batch, k, 2))
+    w[:5] = 0.0                      # the input does not move the vehicle: all or nothing
+    w[5:10, :, 1] = 0.0              # along x only, as the road vehicle
+    centre = rng.uniform(-5, 5, (batch, k, 2))
+    half = rng.uniform(0, 2, (batch, k, 2))
+    d = rng.uniform(0.1, 3, (batch, k))
+    lo, hi = excluded_interval(q, w, centre, half, d)
+    u = np.linspace(-60, 60, 24001)
+    dist = _box_distance(q[..., None, :] + u[:, None] * w[..., None, :], centre[..., None, :], half[..., None, :])
+    inside = (lo[..., None] < u) & (u < hi[..., None])
+    close = dist < d[..., None]
+    # agree everywhere except within a grid step of the interval's ends
+    near_end = (np.abs(u - lo[..., None]) < 0.02) | (np.abs(u - hi[..., None]) < 0.02)
+    assert np.all((inside == close) | near_end)
+    assert np.all(np.isinf(lo[~close.any(axis=-1)]))  # nothing excluded: lo = hi = +inf
+
+
+def test_excluded_interval_of_a_crossing_in_closed_form():
+    # vehicle at s = 0 on y = 0 moving 1 m per unit input; a point agent at (20, 1.2), d = 2
+    lo, hi = excluded_interval(np.zeros((1, 1, 2)), np.array([[[1.0, 0.0]]]), np.array([[[20.0, 1.2]]]),
+                               np.zeros(2), 2.0)
+    half_chord = np.sqrt(2.0 ** 2 - 1.2 ** 2)
+    np.testing.assert_allclose([lo[0, 0], hi[0, 0]], [20 - half_chord, 20 + half_chord])
+
+
+def test_closest_allowed_matches_brute_force():
+    rng = np.random.default_rng(1)
+    batch, k = 300, 5
+    lo = rng.uniform(-2, 17, (batch, k))
+    hi = lo + rng.exponential(3.0, (batch, k))
+    lo[:20, 2:], hi[:20, 2:] = np.inf, np.inf       # some empty intervals
+    u_ref = rng.uniform(-3, 18, batch)
+    u, feasible = closest_allowed(u_ref, 0.0, 15.0, lo, hi)
+    grid = np.linspace(0.0, 15.0, 150001)
+    allowed = ~np.any((lo[:, :, None] < grid) & (grid < hi[:, :, None]), axis=1)
+    for i in range(batch):
+        if not allowed[i].any():
+            assert not feasible[i]
+            continue
+        assert feasible[i]
+        assert 0.0 <= u[i] <= 15.0 and not np.any((lo[i] < u[i]) & (u[i] < hi[i]))
+        best = np.min(np.abs(grid[allowed[i]] - np.clip(u_ref[i], 0, 15)))
+        assert abs(u[i] - np.clip(u_ref[i], 0, 15)) <= best + 1e-4
+
+
+def _crossing(box_x, box_y=0.0, half=(0.0, 0.0), lead=1.0, d_safe=2.0, u_ref=15.0, **kw):
+    filt = PathFilter(system=RoadVehicle1D(lane_y=0.0), d_safe=d_safe, **kw)
+    centre = np.array([[[x, y] for x, y in zip(np.atleast_1d(box_x), np.broadcast_to(box_y, np.shape(np.atleast_1d(box_x))))]])
+    lead = np.broadcast_to(lead, centre.shape[1]).astype(float)
+    return filt(np.zeros((1, 1)), np.array([[u_ref]]), BoxRegion(centre, np.array(half)), lead)
+
+
+def test_path_filter_keeps_passing_waits_or_stops_short():
+    # the box holds its agent 1 s ahead: u excluded in (box_x - 2, box_x + 2)
+    assert _crossing(20.0).u[0, 0] == 15.0                     # 15 m in 1 s stays 5 m short: allowed
+    res = _crossing(14.0)                                       # excluded (12, 16): 16 > 15 m/s, so wait at 12
+    assert res.u[0, 0] == pytest.approx(12.0) and res.feasible[0] and res.active[0]
+    assert res.h[0, 0] == pytest.approx(0.0, abs=1e-9)
+    assert _crossing(14.0, u_ref=13.5).u[0, 0] == pytest.approx(12.0)  # the nearer end (12 vs 16 capped)
+    res = _crossing(14.0, lead=0.5)                             # 0.5 s ahead: excluded (24, 32) m/s: pass freely
+    assert res.u[0, 0] == 15.0 and not res.active[0]
+
+
+def test_path_filter_keeps_the_largest_margin_where_nothing_keeps_d_safe():
+    # four agents 3 m beside the lane; d_safe 4 m excludes every speed in [0, 15]
+    xs = np.array([2.0, 7.0, 12.0, 15.0])
+    res = _crossing(xs, box_y=3.0, d_safe=4.0, bisections=10)
+    assert not res.feasible[0] and res.active[0] and not res.fault[0]
+    grid = np.linspace(0, 15, 150001)
+    clearance = np.min(np.hypot(grid[:, None] - xs, 3.0), axis=1)
+    achieved = np.min(np.hypot(res.u[0, 0] - xs, 3.0))
+    assert achieved >= clearance.max() - 4.0 / 2 ** 10 - 1e-6
+    np.testing.assert_allclose(res.h[0], np.hypot(res.u[0, 0] - xs, 3.0) - 4.0)
+
+
+def test_path_filter_brakes_where_the_path_runs_through_a_box_at_every_speed():
+    res = _crossing(7.5, half=(8.0, 0.5))      # the box covers the path at every speed in [0, 15]
+    assert res.u[0, 0] == 0.0 and not res.feasible[0]
+
+
+def test_path_filter_faults_get_the_fallback():
+    filt = PathFilter(system=RoadVehicle1D(lane_y=0.0), d_safe=2.0)
+    centre = np.array([[[20.0, 0.0]], [[np.nan, 0.0]], [[20.0, 0.0]]])
+    x = np.array([[0.0], [0.0], [np.inf]])
+    res = filt(x, np.full((3, 1), 15.0), BoxRegion(centre, np.zeros(2)), np.array([1.0]))
+    np.testing.assert_array_equal(res.fault, [False, True, True])
+    np.testing.assert_array_equal(res.u[:, 0], [15.0, 0.0, 0.0])
+    assert np.all(np.isfinite(res.u))
+
+
+def test_path_filter_clearance_is_never_negative_where_feasible():
+    rng = np.random.default_rng(2)
+    filt = PathFilter(system=RoadVehicle1D(lane_y=12.0), d_safe=2.5)
+    batch, k = 500, 12
+    x = rng.uniform(0, 40, (batch, 1))
+    centre = np.stack([rng.uniform(20, 40, (batch, k)), rng.uniform(5, 19, (batch, k))], axis=-1)
+    res = filt(x, rng.uniform(0, 15, (batch, 1)), BoxRegion(centre, np.array([0.3, 1.0])),
+               np.tile(0.1 * np.arange(1, 5), 3))
+    assert res.feasible.mean() > 0.2
+    assert np.all(res.h[res.feasible] >= -1e-9)
+    assert np.all((res.u >= 0) & (res.u <= 15))
+
+
+def test_path_filter_extrapolates_a_functional_system_along_its_velocity():
+    # a vehicle driving along the diagonal y = x at speed u: the path is the line through the origin
+    s = np.sqrt(0.5)
+    sys = FunctionalSystem(f=lambda x: np.zeros_like(x), g=lambda x: np.ones((len(x), 1, 1)),
+                           position=lambda x: np.stack([s * x[:, 0], s * x[:, 0]], axis=-1),
+                           position_jacobian=lambda x: np.full((len(x), 2, 1), s),
+                           u_min=np.array([0.0]), u_max=np.array([15.0]), state_dim=1)
+    filt = PathFilter(system=sys, d_safe=1.0)
+    centre = np.array([[[10 * s, 10 * s]]])      # on the diagonal 10 m ahead, 1 s ahead
+    res = filt(np.zeros((1, 1)), np.array([[10.5]]), BoxRegion(centre, np.zeros(2)), np.array([1.0]))
+    assert res.u[0, 0] == pytest.approx(11.0, abs=1e-6)   # pass 1 m beyond it (excluded speeds: (9, 11))
+    res = filt(np.zeros((1, 1)), np.array([[10.0]]), BoxRegion(centre, np.zeros(2)), np.array([1.0]))
+    assert res.u[0, 0] == pytest.approx(9.0, abs=1e-6)    # equally near: the lower end, stop 1 m short
+
+
+def test_path_filter_rejects_what_it_cannot_do():
+    with pytest.raises(ValueError, match="scalar input.*DoubleIntegrator2D has input_dim=2"):
+        PathFilter(system=DoubleIntegrator2D(), d_safe=1.0)
+    with pytest.raises(ValueError, match="bisections must be an int >= 0; got -1"):
+        PathFilter(system=RoadVehicle1D(), d_safe=1.0, bisections=-1)
+    filt = PathFilter(system=RoadVehicle1D(), d_safe=1.0)
+    region = BoxRegion(np.zeros((1, 2, 2)), np.zeros(2))
+    with pytest.raises(ValueError, match="lead_time must be 2 positive times"):
+        filt(np.zeros((1, 1)), np.zeros((1, 1)), region, np.array([0.1]))
+    with pytest.raises(ValueError, match="lead_time must be 2 positive times"):
+        filt(np.zeros((1, 1)), np.zeros((1, 1)), region, np.array([0.1, 0.0]))
