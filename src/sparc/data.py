@@ -56,8 +56,9 @@ class TrajectoryDataset:
         starts = self.steps - horizon + 1
         y = self.trajectories.agent_position
         j = np.arange(1, horizon + 1)
-        ahead = np.stack([y[:, k:k + starts] for k in j], axis=3)  # (K, starts, N, k, 2)
-        targets = (ahead - y[:, :starts, :, None, :]) / (j[:, None] * self.dt)
+        targets = np.stack([y[:, k:k + starts] for k in j], axis=3)  # (K, starts, N, k, 2), then in place:
+        targets -= y[:, :starts, :, None, :]
+        targets /= j[:, None] * self.dt
         return history_windows(z, history)[:, :starts].astype(np.float32), targets
 
     def split(self, sizes: dict[str, int], seed: int = 0) -> dict[str, "TrajectoryDataset"]:
@@ -119,7 +120,9 @@ def residuals(predictor, dataset: TrajectoryDataset) -> np.ndarray:
         predict = predictor.predict_horizon
     k, t = windows.shape[:2]
     predicted = predict(windows.reshape(k * t, *windows.shape[2:]))
-    errors = targets - predicted.reshape(targets.shape)
+    del windows
+    errors = np.subtract(targets, predicted.reshape(targets.shape), out=targets)  # in place: big horizons
+    del predicted
     # steps after an episode finished count nothing: a zero error never raises a sup score
-    valid = dataset.trajectories.valid()[:, :t].reshape(k, t, *([1] * (errors.ndim - 2)))
-    return np.where(valid, errors, 0.0)
+    errors[~dataset.trajectories.valid()[:, :t]] = 0.0
+    return errors

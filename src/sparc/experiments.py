@@ -298,6 +298,7 @@ def _fit(config: PaperStudyConfig, executor):
                                val_targets=slots(yv, masks[1]), progress=config.progress)
     predictor = base if config.horizon == 1 else HorizonPredictor(base, config.horizon)
     timings["train"] = time.perf_counter() - start
+    del x, y, xv, yv, masks  # several GB with many agents and a long horizon
 
     start = time.perf_counter()
     calibrators = _calibrate(config, predictor, parts["train"], parts["cal"])
@@ -340,13 +341,19 @@ def _load_fitted(config: PaperStudyConfig, out: Path):
 
 def _calibrate(config: PaperStudyConfig, predictor, train, cal) -> dict[str, ConformalCalibrator]:
     """Every score of ``config.scores``, fitted on the training and conformalized on the calibration split."""
-    train_res, cal_res = residuals(predictor, train), residuals(predictor, cal)
+    train_res = residuals(predictor, train)
     if config.horizon == 1:
-        return {s: ConformalCalibrator(s).fit(train_res).conformalize(cal_res) for s in SCORES}
-    out = {s: ConformalCalibrator(s).fit(train_res[..., 0, :]).conformalize(cal_res[..., 0, :]) for s in SCORES}
-    lengths = cal.trajectories.length
-    for score in HorizonCalibrator.SCORES:
-        out[score] = HorizonCalibrator(score).fit(train_res).conformalize(cal_res, lengths)
+        out = {s: ConformalCalibrator(s).fit(train_res) for s in SCORES}
+    else:
+        out = {s: ConformalCalibrator(s).fit(train_res[..., 0, :]) for s in SCORES}
+        out.update({s: HorizonCalibrator(s).fit(train_res) for s in HorizonCalibrator.SCORES})
+    del train_res  # the training split's residuals only fix the scales
+    cal_res = residuals(predictor, cal)
+    for score, calibrator in out.items():
+        if score in HorizonCalibrator.SCORES:
+            calibrator.conformalize(cal_res, cal.trajectories.length)
+        else:
+            calibrator.conformalize(cal_res if config.horizon == 1 else cal_res[..., 0, :])
     return out
 
 
