@@ -87,9 +87,11 @@ def test_closed_loop_horizon_coverage_counts_complete_windows():
     assert wide.coverage_horizon == 1.0 and wide.coverage_horizon_agent == 1.0
     point = summarise(simulate(scenario, _Boxes(0.0), episodes=30, seed=1))
     assert point.coverage_horizon == 0.0                  # the pedestrians move: never exactly where they were
-    s = simulate(scenario, _Boxes(np.inf), episodes=30, seed=1).summary
-    # a window of step t needs positions up to t + k: the last k - 1 steps of a full-length run do not complete
-    assert np.all(s.horizon_steps <= np.minimum(s.length, scenario.steps - K_STEPS + 1))
+    for scen in (scenario, AuthorsScenario(pedestrians=2)):  # fixed length; episodes ending at different steps
+        s = simulate(scen, _Boxes(np.inf), episodes=30, seed=1).summary
+        # every live step's window completes, whichever episodes share the shard, except the
+        # last k - 1 steps of a run of scenario.steps (their positions are never simulated)
+        np.testing.assert_array_equal(s.horizon_steps, np.minimum(s.length, scen.steps - K_STEPS + 1))
     assert summarise(simulate(scenario, _Boxes(0.5), episodes=30, seed=1)).coverage_horizon_agent > 0.0
 
 

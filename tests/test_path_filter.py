@@ -147,3 +147,22 @@ def test_path_filter_rejects_what_it_cannot_do():
         filt(np.zeros((1, 1)), np.zeros((1, 1)), region, np.array([0.1]))
     with pytest.raises(ValueError, match="lead_time must be 2 positive times"):
         filt(np.zeros((1, 1)), np.zeros((1, 1)), region, np.array([0.1, 0.0]))
+
+
+def test_closest_allowed_with_unbounded_inputs_and_bad_intervals():
+    u, ok = closest_allowed(np.array([0.0]), -np.inf, np.inf, np.array([[-np.inf]]), np.array([[np.inf]]))
+    assert not ok[0]                                   # the whole line excluded: no finite end to move to
+    u, ok = closest_allowed(np.array([0.0]), -np.inf, 3.0, np.array([[-np.inf]]), np.array([[5.0]]))
+    assert not ok[0]
+    u, ok = closest_allowed(np.array([0.0]), -np.inf, np.inf, np.array([[-1.0]]), np.array([[0.5]]))
+    assert ok[0] and u[0] == 0.5
+    with pytest.raises(ValueError, match="must not be NaN; got 2 NaN ends"):
+        closest_allowed(np.array([1.0]), 0.0, 3.0, np.array([[np.nan, 0.0]]), np.array([[np.nan, 2.0]]))
+
+
+def test_path_filter_infinite_region_is_not_a_fault():
+    filt = PathFilter(system=RoadVehicle1D(lane_y=0.0), d_safe=1.0)
+    res = filt(np.zeros((1, 1)), np.array([[15.0]]), BoxRegion(np.array([[[20.0, 0.0]]]), np.array([np.inf, 1.0])),
+               np.array([1.0]))
+    assert not res.fault[0] and not res.feasible[0] and res.u[0, 0] == 0.0
+    assert np.isnan(_crossing(np.nan).h).all()         # faulty rows: no clearance to report

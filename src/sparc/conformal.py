@@ -170,12 +170,15 @@ class HorizonCalibrator(ConformalCalibrator):
       The boxes hold every agent at every one of the next ``k`` steps, from every step of an
       episode, with probability ``>= 1 - alpha``.
     * ``"horizon_agent"`` (one step, one agent): calibration trajectory ``i`` contributes
-      ``max_{j,c} |e_{t_i,n_i,j,c}| / s_{j,c}`` at one step ``t_i`` drawn uniformly from the
-      steps before its episode finished and one agent ``n_i`` drawn uniformly (from ``seed``),
-      so the ``K`` scores are i.i.d. Guarantee: at a uniformly drawn step of a new episode, a
-      uniformly drawn agent lies in its boxes at every one of the next ``k`` steps with
-      probability ``>= 1 - alpha`` (per agent and step, as a per-sample calibration of each
-      pedestrian claims; not for all agents at once, not for the whole episode).
+      ``max_{j,c} |e_{t_i,n_i,j,c}| / s_{j,c}`` at one step ``t_i`` drawn uniformly from
+      ``t < min(L_i, T - k + 1)`` (``L_i`` the steps before its episode finished; the windows
+      of the residual array) and one agent ``n_i`` drawn uniformly (from ``seed``), so the
+      ``K`` scores are i.i.d. Guarantee, for a new episode from the calibration episodes'
+      distribution: at a step drawn the same way, a uniformly drawn agent lies in its boxes at
+      every one of the next ``k`` steps with probability ``>= 1 - alpha`` (per agent and step,
+      as a per-sample calibration of each pedestrian claims; not for all agents at once, not
+      for the whole episode, and not in closed loop, where the vehicle's reactions shift the
+      distribution).
     """
 
     SCORES = ("horizon", "horizon_agent")
@@ -215,7 +218,7 @@ class HorizonCalibrator(ConformalCalibrator):
         if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
             raise ValueError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
         rng = np.random.default_rng(self.seed)
-        step = np.floor(rng.random(k) * np.minimum(lengths, steps)).astype(int)
+        step = rng.integers(np.minimum(lengths, steps).astype(int))
         agent = rng.integers(agents, size=k)
         return e[np.arange(k), step, agent].max(axis=(1, 2))
 

@@ -332,7 +332,7 @@ def _load_fitted(config: PaperStudyConfig, out: Path):
     except FileFormatError as exc:
         log.warning("not reusing the fitted model in %s: %s", out, exc)
         return None
-    if meta["extra"].get("config_sha256") != _config_digest(config):
+    if meta["extra"].get("config_sha256") != _config_digest(config) or not set(config.scores) <= set(calibrators):
         return None
     log.info("reusing the checkpoint and calibration in %s", out)
     predictor = base if config.horizon == 1 else HorizonPredictor(base, config.horizon)

@@ -168,7 +168,7 @@ def authors_rows(studies: dict) -> list[dict]:
     rows = []
     for n, st in studies.items():
         by = {(m.name, m.score, m.alpha): m for m in st.metrics}
-        path = any(k[0] == "sparc_path" for k in by)
+        path = any(k[:2] == ("sparc_path", "horizon_agent") for k in by)
         ours = {a: by.get(("sparc_path", "horizon_agent", a) if path else ("sparc", "paper", a)) for a in (0.15, 0.25, 0.5)}
         point = by.get(("path_point", None, None) if path else ("vanilla_cbf", None, None))
         theirs = AUTHORS_TABLE.get(n)
@@ -205,9 +205,10 @@ AUTHORS_NOTE = """
 Ours: SPARC with the path filter on multi-step regions, each pedestrian's next k steps calibrated
 at alpha (score horizon_agent); no conformal: the same filter on the point predictions; one-step
 SPARC: the paper's CBF-QP on one-step regions (paper score). 'coverage agent': fraction of
-(step, pedestrian) pairs whose next k positions lay in their boxes, in closed loop (the event the
-calibration bounds by 1 - alpha); 'coverage step': fraction of steps whose next positions of
-every pedestrian lay in the one-step boxes. 'beats theirs': our 95 % upper bound below their rate
+(step, pedestrian) pairs whose next k positions lay in their boxes, in closed loop (the
+calibration bounds this event by 1 - alpha for episodes like its own, collected open loop; the
+closed loop shifts the distribution and weighs long episodes more); 'coverage step': fraction of
+steps whose next positions of every pedestrian lay in the one-step boxes. 'beats theirs': our 95 % upper bound below their rate
 at an equal or higher mean speed.
 """
 

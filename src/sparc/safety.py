@@ -283,13 +283,18 @@ def excluded_interval(q, w, centre, half_width, d):
     """The open interval ``(lo, hi)`` of ``u`` for which ``q + u w`` is closer than ``d`` to a box.
 
     ``q, w, centre: (batch, K, 2)``, ``half_width`` broadcasting to them, ``d`` to ``(batch, K)``;
-    returns ``lo, hi: (batch, K)``, ``lo = hi = +inf`` where no ``u`` is excluded. The points
-    closer than ``d`` form the box grown by ``d``: the union of the box widened by ``d`` along
+    returns ``lo, hi: (batch, K)``, ``lo = hi = +inf`` where no ``u`` is excluded (at ``d = 0``:
+    the points inside the open box). The points closer than ``d`` form the box grown by ``d``: the union of the box widened by ``d`` along
     ``x``, the box widened along ``y`` and the four discs of radius ``d`` at its corners. That
     union is convex, so its trace on the line is the hull of the pieces' intervals.
     """
     d = np.asarray(d, dtype=float)
     half_width = np.asarray(half_width, dtype=float)
+    with np.errstate(invalid="ignore"):  # an infinite box: every corner is at infinity
+        return _excluded_interval(q, w, centre, half_width, d)
+
+
+def _excluded_interval(q, w, centre, half_width, d):
     rx, ry = q[..., 0] - centre[..., 0], q[..., 1] - centre[..., 1]
     wx, wy, hx, hy = w[..., 0], w[..., 1], half_width[..., 0], half_width[..., 1]
     shape = np.broadcast_shapes(rx.shape, hx.shape, d.shape)
@@ -321,11 +326,14 @@ def excluded_interval(q, w, centre, half_width, d):
 def closest_allowed(u, lower, upper, lo, hi):
     """The point of ``[lower, upper]`` outside every open interval ``(lo_k, hi_k)`` closest to ``u``.
 
-    ``u: (batch,)``, scalar bounds, ``lo, hi: (batch, K)``. Returns ``u*`` and ``feasible``,
-    each ``(batch,)``. Exact: sorted by ``lo``, the intervals merge into disjoint components;
+    ``u: (batch,)``, scalar bounds, ``lo, hi: (batch, K)`` (no NaN; ``lo = hi = inf`` for an
+    empty interval). Returns ``u*`` and ``feasible``, each ``(batch,)``. Exact: sorted by ``lo``, the intervals merge into disjoint components;
     ``clip(u)`` is kept if it lies in none, else the nearer admissible end of the component holding
     it (the lower one on a tie); no admissible end means infeasible (``u*`` is ``clip(u)`` there).
     """
+    if np.isnan(lo).any() or np.isnan(hi).any():
+        raise ValueError("closest_allowed: the intervals must not be NaN; got "
+                         f"{int(np.isnan(lo).sum() + np.isnan(hi).sum())} NaN ends")
     u = np.clip(u, lower, upper)
     order = np.argsort(lo, axis=1)
     lo_s, hi_s = np.take_along_axis(lo, order, axis=1), np.take_along_axis(hi, order, axis=1)
@@ -341,7 +349,7 @@ def closest_allowed(u, lower, upper, lo, hi):
     left = np.where(holds, lo_s, -np.inf).max(axis=1)
     right = np.where(holds, end, np.inf).min(axis=1)
     excluded = holds.any(axis=1)
-    ok_left, ok_right = left >= lower, right <= upper
+    ok_left, ok_right = (left >= lower) & np.isfinite(left), (right <= upper) & np.isfinite(right)
     pick = np.where(ok_left & ok_right, np.where(u - left <= right - u, left, right), np.where(ok_left, left, right))
     feasible = ~excluded | ok_left | ok_right
     return np.where(excluded & feasible, pick, u), feasible
@@ -392,14 +400,15 @@ class PathFilter:
     def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time) -> FilterResult:
         """Filter ``u_ref: (batch, 1)`` at ``x: (batch, n)`` against ``region`` (K boxes) holding
         their agents ``lead_time: (K,)`` seconds ahead. ``h: (batch, K)``: the path's clearance
-        minus ``d_safe``."""
+        minus ``d_safe`` (NaN where an input is not finite)."""
         lead_time = np.asarray(lead_time, dtype=float)
         centre = region.centre
         if lead_time.shape != (centre.shape[1],) or not np.all(lead_time > 0):
             raise ValueError(f"lead_time must be {centre.shape[1]} positive times (one per box); got {lead_time!r}")
         lower, upper = float(self.system.u_min[0]), float(self.system.u_max[0])
         half = np.broadcast_to(region.half_width, centre.shape)
-        fault = ~np.isfinite(x.sum(axis=1) + u_ref[:, 0] + centre.sum(axis=(1, 2)) + half.sum(axis=(1, 2)))
+        # an infinite half-width is a region (the whole line or plane), not a fault
+        fault = ~np.isfinite(x.sum(axis=1) + u_ref[:, 0] + centre.sum(axis=(1, 2))) | np.isnan(half).any(axis=(1, 2))
         centre, half = np.where(fault[:, None, None], 0.0, centre), np.where(fault[:, None, None], 0.0, half)
         ur = np.where(fault, 0.0, u_ref[:, 0])
         q, w = self.path(np.where(fault[:, None], 0.0, x), lead_time)
@@ -412,7 +421,8 @@ class PathFilter:
         d, _ = BoxRegion(centre, half).distance(q + u[:, None, None] * w)
         changed = np.abs(u - np.clip(ur, lower, upper)) > 1e-9 * (1.0 + np.abs(u))
         ok = feasible & ~fault
-        return FilterResult(u=u[:, None], h=d - self.d_safe, active=~ok | changed, feasible=ok, fault=fault)
+        h = np.where(fault[:, None], np.nan, d - self.d_safe)
+        return FilterResult(u=u[:, None], h=h, active=~ok | changed, feasible=ok, fault=fault)
 
     def _largest_margin(self, q, w, centre, half, u_ref, lower, upper):
         """Bisection on the margin ``d`` in ``[0, d_safe]``: the input of the largest feasible

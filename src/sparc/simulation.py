@@ -82,9 +82,10 @@ class EpisodeSummary:
     ``fault_steps``: of those, steps whose filter inputs were not finite. ``length``: steps
     before the scenario declared the episode finished; ``mean_speed`` is over those steps, and
     nothing is counted after them. For multi-step regions (``action.horizon_region``, ``k``
-    boxes per agent): ``horizon_steps`` counts steps whose next ``k`` positions were all
-    simulated, ``horizon_covered`` those where every agent lay in its box at each of the ``k``
-    steps, ``horizon_agent_covered`` the agents that did (summed over those steps).
+    boxes per agent): ``horizon_steps`` counts the steps before the episode finished whose next
+    ``k`` positions were simulated (all but the last ``k - 1`` of a run of ``scenario.steps``),
+    ``horizon_covered`` those where every agent lay in its box at each of the ``k`` steps,
+    ``horizon_agent_covered`` the agents that did (summed over those steps).
     """
 
     collision_step: np.ndarray
@@ -220,8 +221,8 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
         done |= scenario.finished(x, y)
         if progress is not None:
             progress.update(batch)
-        if done.all():  # nothing more can count: later steps are the final state, held
-            break
+        if done.all() and not any(item[3].any() for item in pending):
+            break  # nothing more can count (no live step's k-step window is open): later steps are the final state, held
     if rec is not None:
         last = t + 1
         rec.vehicle_position[:, last:], rec.vehicle_velocity[:, last:] = p[:record, None], v[:record, None]
@@ -239,7 +240,7 @@ def _shard_task(scenario, controller, seq, size, keep):
     return _run_shard(scenario, controller, seq, size, keep)
 
 
-SHARD_VERSION = 2
+SHARD_VERSION = 3
 
 
 class ShardStore:
