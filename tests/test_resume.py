@@ -43,6 +43,9 @@ def test_kill_and_resume_gives_identical_results(tmp_path):
         read_checked(path, "shard", SHARD_VERSION)
 
     subprocess.run(_command(killed), env=env, check=True, stdout=subprocess.DEVNULL)
+    # the restart loaded the shards the killed run wrote: one shard directory per controller
+    # (a controller fingerprint that differed between processes would have started new ones)
+    assert len(list(killed.glob("shards/*"))) == len(_results(killed)["controllers"])
     fresh = tmp_path / "fresh"
     subprocess.run(_command(fresh), env=env, check=True, stdout=subprocess.DEVNULL)
     assert _results(killed) == _results(fresh)

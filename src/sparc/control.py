@@ -6,6 +6,7 @@ control, the region it kept out of (if any) and the filter's diagnostics.
 
 from __future__ import annotations
 
+import pickle
 from abc import ABC, abstractmethod
 from typing import NamedTuple
 
@@ -61,15 +62,37 @@ class Controller(ABC):
         conformal inference); a no-op by default."""
 
     def fingerprint(self) -> str:
-        """Digest of everything the controller's behaviour depends on (its pickled state)."""
+        """Digest of everything the controller's behaviour depends on: its pickled state, the same
+        in every process (tensors by value: plain pickling names a tensor's storage by its
+        memory address)."""
         import hashlib
-        import pickle
+        import io
 
-        return hashlib.sha256(pickle.dumps(self)).hexdigest()
+        buf = io.BytesIO()
+        _ContentPickler(buf).dump(self)
+        return hashlib.sha256(buf.getvalue()).hexdigest()
 
     def describe(self) -> dict:
         """Identity of the controller for results tables."""
         return {"name": self.name, "score": self.score, "alpha": self.alpha}
+
+
+def _tensor_from(array):
+    import torch
+
+    return torch.from_numpy(array)
+
+
+class _ContentPickler(pickle.Pickler):
+    """Pickles tensors as their values, so equal states give equal bytes in any process."""
+
+    def reducer_override(self, obj):
+        if type(obj).__module__.startswith("torch"):
+            import torch
+
+            if isinstance(obj, torch.Tensor):
+                return _tensor_from, (obj.detach().cpu().numpy(),)
+        return NotImplemented
 
 
 class ReferenceController(Controller):

@@ -208,8 +208,8 @@ SPARC: the paper's CBF-QP on one-step regions (paper score). 'coverage agent': f
 (step, pedestrian) pairs whose next k positions lay in their boxes, in closed loop (the
 calibration bounds this event by 1 - alpha for episodes like its own, collected open loop; the
 closed loop shifts the distribution and weighs long episodes more); 'coverage step': fraction of
-steps whose next positions of every pedestrian lay in the one-step boxes. 'beats theirs': our 95 % upper bound below their rate
-at an equal or higher mean speed.
+steps whose next positions of every pedestrian lay in the one-step boxes. 'beats theirs': our
+95 % upper bound below their rate at an equal or higher mean speed.
 """
 
 
