@@ -134,8 +134,10 @@ class PaperStudyConfig:
     @property
     def families(self) -> tuple[str, ...]:
         """The controller families this study evaluates (:data:`CONTROLLER_FAMILIES`): those of
-        ``controllers``, or every one that applies (the path filter needs a horizon ``k > 1``
-        and a scalar input)."""
+        ``controllers``, or by default the reference, the vanilla CBF, the CBF on the paper's and
+        the joint score and, with a horizon ``k > 1``, the CBF on the whole-episode horizon score
+        and (for a scalar input) the path filter on both horizon scores and on the point
+        predictions. ``cbf:horizon_agent`` runs only when named."""
         if self.controllers is not None:
             return tuple(self.controllers)
         out = ("reference", "vanilla", "cbf:paper", "cbf:joint")
