@@ -6,7 +6,7 @@ import time
 
 import numpy as np
 
-__all__ = ["warm", "forward_shard"]
+__all__ = ["warm", "forward_shard", "matmul_rate"]
 
 
 def warm(predictor, seconds: float) -> int:
@@ -30,3 +30,16 @@ def forward_shard(predictor, size: int, steps: int, seed: int) -> float:
     for _ in range(steps):
         predictor.predict(windows)
     return time.perf_counter() - start
+
+
+def matmul_rate(size: int, repeats: int) -> float:
+    """float32 FLOP/s of ``repeats`` products of two ``(size, size)`` matrices in this worker
+    (the machine's matrix-multiply peak, one worker per core)."""
+    import torch
+
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b  # warm-up
+    start = time.perf_counter()
+    for _ in range(repeats):
+        a @ b
+    return 2.0 * size**3 * repeats / (time.perf_counter() - start)

@@ -55,7 +55,8 @@ log = logging.getLogger("benchmarks")
 
 #: Figure names of every group, in the order they are printed.
 GROUPS = {
-    "throughput": ("closed_loop_throughput", "mlp_forward_throughput", "closed_loop_throughput_serial"),
+    "throughput": ("closed_loop_throughput", "mlp_forward_throughput", "mlp_forward_peak_share",
+                   "closed_loop_throughput_serial"),
     "qp": ("qp_closed_loop_speedup", "qp_filter_speedup", "qp_control_max_abs_diff"),
     "training": ("training_wall_time", "training_wall_time_batch1024", "training_wall_time_2threads"),
     "end_to_end": ("reproduce_full_wall_time", "reproduce_full_peak_memory"),
@@ -63,7 +64,10 @@ GROUPS = {
     "social_force": tuple(f"social_force_step_{m}_n{n}" for m in ("paper", "released") for n in (1, 3, 9)),
     "path_filter": tuple(f"path_filter_step_n{n}" for n in (1, 3, 9)),
     "latency": tuple(f"latency_{k}_N{n}" for n in (1, 3, 9) for k in ("cbf", "path")),
+    "authors_full": ("authors_full_wall_time",),
 }
+#: Groups that run only when named in ``--only`` (``authors_full`` takes about an hour).
+OPT_IN = ("authors_full",)
 GB = 1e9
 
 
@@ -88,6 +92,8 @@ class BenchConfig:
     episodes: int = 100_000
     shard_size: int | None = None  # None: sparc.simulation.DEFAULT_SHARD_SIZE
     serial_episodes: int = 100_000
+    matmul_size: int = 1024
+    matmul_repeats: int = 30
     # qp
     qp_episodes: int = 2_000
     # training
@@ -97,6 +103,7 @@ class BenchConfig:
     batch_sizes: tuple[int, int] = (4096, 1024)
     # end to end
     reproduce_args: tuple[str, ...] = ("--full",)
+    authors_args: tuple[str, ...] = ("--full",)
     # scaling
     scaling_episodes: tuple[int, ...] = (1_000, 10_000, 100_000, 1_000_000)
     scaling_shard_size: int | None = None
@@ -116,10 +123,12 @@ class BenchConfig:
     @classmethod
     def quick_sizes(cls) -> "BenchConfig":
         return cls(quick=True, repeats=1, setup_trajectories=60, setup_cal_trajectories=40, setup_epochs=1,
-                   episodes=4_000, shard_size=1_000, serial_episodes=2_000, qp_episodes=100,
+                   episodes=4_000, shard_size=1_000, serial_episodes=2_000, matmul_size=128, qp_episodes=100,
                    train_trajectories=100, val_trajectories=20, epochs=2,
                    reproduce_args=("--episodes", "200", "--train-trajectories", "50", "--epochs", "1",
                                    "--no-figures"),
+                   authors_args=("--pedestrians", "1", "--episodes", "200", "--train-trajectories", "50",
+                                 "--epochs", "1", "--open-loop-episodes", "0", "--closed-loop-trajectories", "20"),
                    scaling_episodes=(500, 1_000, 2_000, 4_000), scaling_shard_size=500,
                    kernel_episodes=200, kernel_repeats=1, latency_steps=100, latency_authors_calls=10)
 
@@ -230,6 +239,22 @@ def _forward_on_pool(pool, predictor, episodes: int, shard: int, steps: int) -> 
     return time.perf_counter() - start
 
 
+def _matmul_peak(pool, cfg: BenchConfig) -> float:
+    """float32 matrix-multiply FLOP/s of the pool's workers at once (summed), or of this process."""
+    from _pool import matmul_rate
+
+    if pool is None:
+        return matmul_rate(cfg.matmul_size, cfg.matmul_repeats)
+    futures = [pool.submit(matmul_rate, cfg.matmul_size, cfg.matmul_repeats) for _ in range(cfg.workers)]
+    return sum(f.result() for f in futures)
+
+
+def _forward_flops(predictor) -> int:
+    """Floating-point operations of one forward pass: 2 per multiply-add of each layer."""
+    widths = [predictor.history * predictor.features, *predictor.hidden, 2 * predictor.agents]
+    return 2 * sum(a * b for a, b in zip(widths, widths[1:]))
+
+
 def bench_throughput(cfg: BenchConfig, setup: Setup, pool) -> list[dict]:
     import torch
 
@@ -244,6 +269,8 @@ def bench_throughput(cfg: BenchConfig, setup: Setup, pool) -> list[dict]:
         loop.append(cfg.episodes * steps / res.seconds)
         forward.append(cfg.episodes * steps / _forward_on_pool(pool, setup.predictor, cfg.episodes, shard, steps))
     ratios = [a / b for a, b in zip(loop, forward)]
+    peak = _matmul_peak(pool, cfg)
+    flops = _forward_flops(setup.predictor)
     torch.set_num_threads(1)
     serial = []
     for _ in range(cfg.repeats):
@@ -254,8 +281,8 @@ def bench_throughput(cfg: BenchConfig, setup: Setup, pool) -> list[dict]:
     value, ratio = _median(loop), _median(ratios)
     return [
         figure("closed_loop_throughput", value, "episode-steps/s", compared_to="mlp_forward_throughput",
-               ratio=ratio, target="value >= 3e6 episode-steps/s and ratio (loop / forward alone) >= 0.5",
-               met=bool(value >= 3e6 and ratio >= 0.5), met_value=bool(value >= 3e6), met_ratio=bool(ratio >= 0.5),
+               ratio=ratio, target="ratio (loop / forward alone, median over repeats) >= 0.8",
+               met=bool(ratio >= 0.8),
                best=max(loop), best_ratio=max(ratios), episodes=cfg.episodes, **pool_ctx, runs=loop, ratios=ratios,
                controller=ctl.describe(),
                predictor={"history": 5, "hidden": [64, 64], "features": setup.predictor.features},
@@ -263,6 +290,12 @@ def bench_throughput(cfg: BenchConfig, setup: Setup, pool) -> list[dict]:
         figure("mlp_forward_throughput", _median(forward), "episode-steps/s", best=max(forward),
                note="predictor.predict on float32 windows (shard, 5, 6), `steps` passes per shard, same pool",
                episodes=cfg.episodes, **pool_ctx, runs=forward),
+        figure("mlp_forward_peak_share", _median(forward) * flops / peak, "of float32 matmul peak",
+               target="value >= 0.4", met=bool(_median(forward) * flops / peak >= 0.4),
+               flops_per_forward=flops, forward_flops_per_s=_median(forward) * flops, matmul_peak_flops_per_s=peak,
+               method=f"peak: products of two ({cfg.matmul_size}, {cfg.matmul_size}) float32 matrices, one per "
+                      "worker at once, summed; forward: 2 x multiply-adds of the three layers per episode-step",
+               **pool_ctx),
         figure("closed_loop_throughput_serial", _median(serial), "episode-steps/s", best=max(serial),
                compared_to="closed_loop_throughput", ratio=value / _median(serial),
                note="ratio: speed-up of the pool over one process", episodes=cfg.serial_episodes, workers=1,
@@ -453,8 +486,8 @@ def bench_end_to_end(cfg: BenchConfig) -> list[dict]:
                else "default (all CPUs)")
     ctx = dict(command=shown, workers=workers, quick=cfg.quick)
     return [
-        figure("reproduce_full_wall_time", usage["seconds"], "s", target="value <= 180 s",
-               met=bool(usage["seconds"] <= 180), stage_timings_s=timings, wall_with_wrapper_s=wall,
+        figure("reproduce_full_wall_time", usage["seconds"], "s", target="value <= 60 s",
+               met=bool(usage["seconds"] <= 60), stage_timings_s=timings, wall_with_wrapper_s=wall,
                children_cpu_s=usage["children_user_s"] + usage["children_system_s"], **ctx),
         figure("reproduce_full_peak_memory", peak / GB, "GB", target="value <= 3 GB", met=bool(peak <= 3 * GB),
                method="max(sampled peak of summed VmRSS over the process tree every 0.2 s, "
@@ -463,6 +496,28 @@ def bench_end_to_end(cfg: BenchConfig) -> list[dict]:
                max_single_process_rss_gb=usage["max_single_process_rss_bytes"] / GB,
                processes=sampler.peak_processes, **ctx),
     ]
+
+
+def bench_authors_full(cfg: BenchConfig) -> list[dict]:
+    """``sparc benchmark authors`` at ``cfg.authors_args`` (default ``--full``: every column at 1e5
+    episodes, N = 1, 3, 5, 7, 9, fitting included) for both pedestrian models, one after the other."""
+    runs = {}
+    with tempfile.TemporaryDirectory(prefix="sparc-bench-") as tmp:
+        for model in ("paper", "released"):
+            out = Path(tmp) / model
+            cmd = [sys.executable, "-m", "sparc.cli", "benchmark", "authors", *cfg.authors_args,
+                   "--pedestrian-model", model, "--no-figures", "--quiet", "--out", str(out)]
+            start = time.perf_counter()
+            code, _, stderr, _ = _run_subprocess(cmd)
+            if code != 0:
+                raise RuntimeError(f"sparc benchmark authors exited with status {code}: {stderr.strip()[-2000:]}")
+            doc = json.loads(next(out.glob("authors*.json")).read_text())
+            runs[model] = {"wall_s": time.perf_counter() - start,
+                           "stage_timings_s": {n: st["timings_s"] for n, st in doc["studies"].items()}}
+    total = sum(r["wall_s"] for r in runs.values())
+    return [figure("authors_full_wall_time", total, "s", target="value <= 1800 s (both pedestrian models)",
+                   met=bool(total <= 1800), command="sparc benchmark authors " + " ".join(cfg.authors_args)
+                   + " --pedestrian-model paper|released --no-figures --quiet", runs=runs, quick=cfg.quick)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -638,12 +693,13 @@ def _parse(argv):
     parser = argparse.ArgumentParser(prog="benchmarks/run.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes: checks that everything runs (< 60 s)")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "latest.json", help="JSON file to write")
-    parser.add_argument("--only", default=None, help=f"comma-separated groups: {', '.join(GROUPS)}")
+    parser.add_argument("--only", default=None, help=f"comma-separated groups: {', '.join(GROUPS)} (default: "
+                        f"all but {', '.join(OPT_IN)})")
     parser.add_argument("--authors-repo", default=None,
                         help="a checkout of Yangming911/Conformal_Tube_MPC (with cvxpy and pandas installed): the "
                              "latency group times their controller beside ours")
     args = parser.parse_args(argv)
-    groups = list(GROUPS)
+    groups = [g for g in GROUPS if g not in OPT_IN]
     if args.only is not None:
         groups = [g.strip() for g in args.only.split(",") if g.strip()]
         unknown = [g for g in groups if g not in GROUPS]
@@ -674,6 +730,8 @@ def _run_group(group: str, cfg: BenchConfig, state: dict) -> list[dict]:
         return bench_social_force(cfg)
     if group == "path_filter":
         return bench_path_filter(cfg)
+    if group == "authors_full":
+        return bench_authors_full(cfg)
     if group == "latency":
         from _latency import bench_latency
 

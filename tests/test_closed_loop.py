@@ -49,6 +49,18 @@ def test_damping_turns_the_2_cycle_into_convergence_to_the_fixed_point():
     np.testing.assert_allclose(out.radius, [2.0, 2.0])
 
 
+def test_damping_takes_an_infinite_radius_as_is_and_never_makes_nan():
+    """Too few closed-loop scores give an infinite quantile; damping toward or away from it
+    (``inf + beta (R - inf)``) was NaN, which the controller then refused."""
+    few = ConformalCalibrator("joint")
+    few.scales, few.scores = np.ones(2), np.ones(3)  # the 4th smallest of 3 scores: an infinite radius
+    assert np.all(few.radius(ALPHA) == np.inf)
+    out = iterate(_calibrator(1.0), ALPHA, lambda r: few if r[0] < 10 else _calibrator(2.0), tol=1e-6,
+                  update="damped", max_iterations=4)
+    assert [float(r[0]) for r in out.radii] == [1.0, np.inf, 2.0, np.inf]
+    assert not out.converged and np.all(out.radius == np.inf)
+
+
 def test_the_iteration_cap_returns_the_larger_of_the_last_radius_and_its_image():
     out = iterate(_calibrator(1.0), ALPHA, _map(lambda r: 3.0 - 0.9 * r), tol=1e-9, update="plain", max_iterations=3)
     assert not out.converged and not out.cycle and out.iterations == 3

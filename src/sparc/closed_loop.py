@@ -359,7 +359,12 @@ def iterate(calibrator: ConformalCalibrator, alpha: float, evaluate: Callable[[n
         if changes[-1] <= spreads[-1]:
             converged = True
             break
-        proposal = radii[-1] + beta * (target - radii[-1]) if update == "damped" and not robust else target
+        if update == "damped" and not robust:  # damping is between finite radii; an infinite one is taken as is
+            with np.errstate(invalid="ignore"):
+                proposal = np.where(np.isfinite(radii[-1]) & np.isfinite(target),
+                                    radii[-1] + beta * (target - radii[-1]), target)
+        else:
+            proposal = target
         previous = (np.asarray(current.scores),)
         if update == "plain" and not robust and len(radii) >= 2 and relative_change(proposal, radii[-2]) <= spreads[-1]:
             cycle = True  # T(R_i) returns to R_{i-1}: a 2-cycle that plain iteration never leaves
