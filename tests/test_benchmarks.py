@@ -12,7 +12,7 @@ from pathlib import Path
 RUN = Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
 
 FIGURES = {
-    "closed_loop_throughput", "mlp_forward_throughput", "closed_loop_throughput_serial",
+    "closed_loop_throughput", "mlp_forward_throughput", "mlp_forward_peak_share", "closed_loop_throughput_serial",
     "qp_closed_loop_speedup", "qp_filter_speedup", "qp_control_max_abs_diff",
     "training_wall_time", "training_wall_time_batch1024", "training_wall_time_2threads",
     "reproduce_full_wall_time", "reproduce_full_peak_memory",
