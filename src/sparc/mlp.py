@@ -15,13 +15,11 @@ from sparc.errors import ShapeError
 __all__ = ["MLPPredictor", "TrainConfig", "TrainResult", "train_mlp"]
 
 
-
-
 class _MLP(nn.Sequential):
     def __init__(self, inputs: int, hidden: tuple[int, ...], outputs: int):
         layers, width = [], inputs
         for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
+            layers += [nn.Linear(width, h), nn.ReLU(inplace=True)]  # in place: the same numbers, one tensor fewer
             width = h
         super().__init__(*layers, nn.Linear(width, outputs))
 
