@@ -235,3 +235,122 @@ def test_stop_and_go_collection_brakes_waits_and_restarts():
         AuthorsScenario(reference_profile="wobbly")
     with pytest.raises(ValueError, match=re.escape("AuthorsScenario.max_wait must be a finite number >= 0; got -1.0")):
         AuthorsScenario(max_wait=-1.0)
+
+
+def _authors_controllers(agents: int):
+    """An untrained one-step MLP under the CBF-QP and a 15-step one under the path filter (the
+    speed of the closed loop does not depend on training; the bookkeeping is what is tested)."""
+    from sparc.mlp import MLPPredictor
+    from sparc.models.scenarios import AuthorsScenario
+    from sparc.prediction import HorizonPredictor
+    from sparc.safety import PathFilter
+
+    scenario = AuthorsScenario(pedestrians=agents, pedestrian_model="released")
+    features, k = 4 + 2 * agents, 15
+    one = MLPPredictor(history=5, features=features, agents=agents)
+    many = HorizonPredictor(MLPPredictor(history=5, features=features, agents=agents * k), k)
+    cbf = SafetyFilter(system=scenario.system, d_safe=scenario.d_safe)
+    path = PathFilter(system=scenario.system, d_safe=scenario.d_safe)
+    radius = np.tile([0.3, 1.0], (k, 1))
+    return scenario, [SPARCController(one, [0.3, 1.0], cbf, scenario.dt),
+                      SPARCController(many, radius, path, scenario.dt, name="sparc_path")]
+
+
+@pytest.mark.parametrize("agents", [1, 3])
+def test_episodes_whose_results_are_final_are_dropped_without_changing_a_number(agents, monkeypatch):
+    """Rows-independent controllers stop acting for episodes that finished (and whose last
+    multi-step region was scored): every summary and recorded trajectory stays bit-identical."""
+    from sparc.runtime import Runtime
+
+    scenario, controllers = _authors_controllers(agents)
+    sizes = []
+    act_batch = Runtime.act_batch
+
+    def spy(self, x, y, u_ref, *, rows=None):
+        sizes.append(len(x) if rows is None else len(rows))
+        return act_batch(self, x, y, u_ref, rows=rows)
+
+    monkeypatch.setattr(Runtime, "act_batch", spy)
+    for ctl in controllers:
+        sizes.clear()
+        dropped = simulate(scenario, ctl, episodes=600, seed=5, shard_size=300, record=12)
+        assert min(sizes) < 300, "no episode was dropped: the test tests nothing"
+        ctl.rows_independent = False  # the same controller acting for every episode, as before
+        sizes.clear()
+        full = simulate(scenario, ctl, episodes=600, seed=5, shard_size=300, record=12)
+        assert min(sizes) == 300
+        for f in full.summary.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(dropped.summary, f), getattr(full.summary, f), err_msg=f)
+        for f in full.trajectories.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(dropped.trajectories, f), getattr(full.trajectories, f), err_msg=f)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _ChasedScenario(_FollowerScenario):
+    """Episodes that finish at different steps (the vehicle past x = 2 at a speed in [1, 3]) while
+    the agent, at the vehicle's velocity plus noise, keeps depending on its control."""
+
+    steps: int = 30
+
+    def sample_initial(self, batch, rng):
+        return InitialState(np.zeros((batch, 1)), np.zeros((batch, 1, 2)), rng.uniform(1.0, 3.0, (batch, 1)))
+
+    def finished(self, x, y):
+        return x[:, 0] > 2.0
+
+
+def test_a_dropped_episode_is_one_whose_last_region_was_scored():
+    """The control of an episode that finished still moves the agents its last multi-step region
+    is scored on; dropping it one step too early changes the horizon coverage counts."""
+    from sparc.agents import AgentModel
+    from sparc.conformal import BoxRegion
+    from sparc.control import Action, Controller
+
+    class NoisyFollower(AgentModel):
+        sees_control = True
+
+        def sample_velocity(self, vehicle_position, vehicle_velocity, y, rng):
+            return vehicle_velocity[:, None, :] + 0.5 * rng.standard_normal(y.shape)
+
+    class HalfSpeed(Controller):  # half the reference, 4-step boxes on the agent's path at that speed
+        rows_independent = True
+        lead = 0.1 * np.arange(1, 5)
+
+        def act(self, obs):
+            u = 0.5 * obs.u_ref
+            centre = obs.y[:, :, None, :] + self.lead[:, None] * np.stack([u, np.zeros_like(u)], -1)[:, :, None]
+            half = np.c_[0.05 * np.arange(1, 5), np.full(4, 10.0)]
+            return Action(u=u, region=BoxRegion(centre[:, :, 0], half[0]), horizon_region=BoxRegion(centre, half))
+
+    scenario, ctl = _ChasedScenario(model=NoisyFollower()), HalfSpeed()
+    dropped = simulate(scenario, ctl, episodes=400, seed=2, shard_size=400).summary
+    ctl.rows_independent = False
+    full = simulate(scenario, ctl, episodes=400, seed=2, shard_size=400).summary
+    assert len(set(full.length)) > 3 and full.horizon_steps.sum() > 0
+    for f in full.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(dropped, f), getattr(full, f), err_msg=f)
+
+
+def test_rows_to_act_keeps_live_episodes_open_windows_recorded_ones_and_a_minimum():
+    from sparc.simulation import MIN_ROWS, _rows_to_act
+
+    first_dead = np.full(200, 100)
+    first_dead[:150] = 10  # 150 episodes not live from step 10 on
+    assert _rows_to_act(9, first_dead.copy(), 1, 0) is None  # all live
+    # 50 live ones and the first 14 others up to MIN_ROWS = 64
+    np.testing.assert_array_equal(_rows_to_act(10, first_dead.copy(), 1, 0),
+                                  np.r_[np.arange(MIN_ROWS - 50), np.arange(150, 200)])
+    assert _rows_to_act(12, first_dead.copy(), 4, 0) is None  # step 12 still moves the window made at step 9
+    np.testing.assert_array_equal(_rows_to_act(13, first_dead.copy(), 4, 70), np.r_[np.arange(70), np.arange(150, 200)])
+
+
+def test_only_a_rows_independent_controller_may_act_for_some_rows():
+    from sparc.runtime import Runtime
+
+    class Counting(ReferenceController):
+        rows_independent = False
+
+    runtime = Runtime(RoadVehicle1D(), Counting())
+    runtime.reset(4)
+    with pytest.raises(ValueError, match="'reference' is not rows_independent"):
+        runtime.act_batch(np.zeros((4, 1)), np.zeros((4, 1, 2)), np.ones((4, 1)), rows=np.array([0, 2]))

@@ -52,6 +52,10 @@ class Controller(ABC):
     alpha: float | None = None
     event: str | None = None
     history: int = 1
+    #: True if the action on any subset of the batch's rows is those rows of the action on the
+    #: whole batch (no state across episodes or steps): the simulator then stops computing it for
+    #: episodes whose results are final (:func:`sparc.simulation.simulate`).
+    rows_independent: bool = False
 
     def reset(self, batch: int) -> None:
         """Start ``batch`` new episodes (called at the start of every shard); stateless by default."""
@@ -105,6 +109,7 @@ class ReferenceController(Controller):
     """Apply the reference control unchanged (the paper's "Random" row)."""
 
     name = "reference"
+    rows_independent = True
 
     def act(self, obs):
         return Action(u=obs.u_ref)
@@ -123,6 +128,8 @@ class SPARCController(Controller):
     point prediction. ``event``: the coverage event ``radius``'s calibration bounds (``calibrated``
     takes the calibrator's).
     """
+
+    rows_independent = True  # a Predictor maps each window alone, the filters solve each row alone
 
     def __init__(self, predictor: Predictor, radius, safety_filter: SafetyFilter | PathFilter, dt: float, *,
                  name: str = "sparc", score: str | None = None, alpha: float | None = None,

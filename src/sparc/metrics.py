@@ -89,7 +89,9 @@ class EpisodeTally:
         return any(item[2].any() for item in self._pending)
 
     def step(self, t: int, live: np.ndarray, velocity: np.ndarray, collided: np.ndarray, y_next: np.ndarray,
-             action: "Action") -> None:
+             action: "Action", rows: np.ndarray | None = None) -> None:
+        """``rows``: the episodes the action's region, filter and horizon region cover (sorted
+        indices, every live one among them; None: all)."""
         speed = np.sqrt(np.einsum("bk,bk->b", velocity, velocity))
         hit = np.any(collided, axis=1) & live
         new = hit & (self.collision_step < 0)
@@ -97,30 +99,35 @@ class EpisodeTally:
         self.stopped[new] = speed[new] < self.stopped_speed
         self.speed_sum += speed * live
         self.live_steps += live
+        sel = slice(None) if rows is None else rows
+        live_sel = live[sel]
+        first = np.flatnonzero(new[sel])  # new collisions, as positions in sel
+        at = first if rows is None else rows[first]
         if action.region is not None:
-            inside = np.all(action.region.contains(y_next), axis=1)
-            self.covered += inside & live
-            self.regions += live
-            self.covered_hit[new] = inside[new]
-            self.area_sum += np.broadcast_to(action.region.area(), y_next.shape[:2]).sum(axis=1) * live
+            inside = np.all(action.region.contains(y_next[sel]), axis=1)
+            self.covered[sel] += inside & live_sel
+            self.regions[sel] += live_sel
+            self.covered_hit[at] = inside[first]
+            area = np.broadcast_to(action.region.area(), live_sel.shape + y_next.shape[1:2])
+            self.area_sum[sel] += area.sum(axis=1) * live_sel
         if action.horizon_region is not None:
-            self._pending.append([action.horizon_region, t, live])
+            self._pending.append([action.horizon_region, t, live_sel, sel])
             if self._ring is None:
-                self._ring = np.empty(action.horizon_region.centre.shape)
+                self._ring = np.empty(live.shape + action.horizon_region.centre.shape[1:])
         if self._ring is not None:  # y_next is the position for box j of the region made at step t - j
             self._ring[:, :, t % self._ring.shape[2]] = y_next
         while self._pending and t - self._pending[0][1] + 1 == self._pending[0][0].centre.shape[2]:
-            region, made, was_live = self._pending.pop(0)
-            inside_all = region.contains_ring(self._ring, made)
-            self.horizon_steps += was_live
-            self.horizon_covered += np.all(inside_all, axis=1) & was_live
-            self.horizon_agent_covered += inside_all.sum(axis=1) * was_live
+            region, made, was_live, made_sel = self._pending.pop(0)
+            inside_all = region.contains_ring(self._ring[made_sel], made)
+            self.horizon_steps[made_sel] += was_live
+            self.horizon_covered[made_sel] += np.all(inside_all, axis=1) & was_live
+            self.horizon_agent_covered[made_sel] += inside_all.sum(axis=1) * was_live
         if action.filter is not None:
             bad = ~action.filter.feasible
-            self.infeasible += bad & live
-            self.faults += action.filter.fault & live
-            self.active += action.filter.active & live
-            self.infeasible_hit[new] = bad[new]
+            self.infeasible[sel] += bad & live_sel
+            self.faults[sel] += action.filter.fault & live_sel
+            self.active[sel] += action.filter.active & live_sel
+            self.infeasible_hit[at] = bad[first]
 
     def summary(self) -> EpisodeSummary:
         live = np.maximum(self.live_steps, 1)

@@ -64,7 +64,7 @@ class Runtime:
             raise TypeError(f"controller must be a sparc.control.Controller; got {type(controller).__name__}")
         self.system, self.controller = system, controller
         self._buffer: HistoryBuffer | None = None
-        self._pending: tuple[Observation, Action] | None = None
+        self._pending: tuple[Observation, Action, np.ndarray | None] | None = None
         self._u_prev: np.ndarray | None = None
         self.t = 0
 
@@ -76,24 +76,39 @@ class Runtime:
         self._u_prev = None if u_prev is None else self.system.check_input(np.reshape(u_prev, (batch, -1)), "u_prev")
         self.t = 0
 
-    def act_batch(self, x: np.ndarray, y: np.ndarray, u_ref: np.ndarray) -> Action:
-        """Controls for ``x: (batch, n)``, agents ``y: (batch, N, 2)``, references ``u_ref: (batch, m)``."""
+    def act_batch(self, x: np.ndarray, y: np.ndarray, u_ref: np.ndarray, *, rows: np.ndarray | None = None) -> Action:
+        """Controls for ``x: (batch, n)``, agents ``y: (batch, N, 2)``, references ``u_ref: (batch, m)``.
+
+        ``rows`` (sorted episode indices, for a controller with ``rows_independent``): the
+        controller acts for those episodes only and the others keep ``u_ref``; the action's ``u``
+        is then ``(batch, m)`` and its region, filter and horizon region cover ``rows``.
+        """
         if self._buffer is None:
             raise IncorrectOrderError("Incorrect method order: call reset before act.")
         u_prev = u_ref if self._u_prev is None else self._u_prev
         window = self._buffer.push(joint_state(self.system.position(x), self.system.velocity(x, u_prev), y))
-        obs = Observation(self.t, x, y, window, u_ref)
-        action = self.controller.act(obs)
-        self._pending, self._u_prev = (obs, action), action.u
+        if rows is None:
+            obs = Observation(self.t, x, y, window, u_ref)
+            action = self.controller.act(obs)
+            u = action.u
+        else:
+            if not self.controller.rows_independent:
+                raise ValueError(f"controller {self.controller.name!r} is not rows_independent; it must act for "
+                                 "every episode of the batch (rows=None)")
+            obs = Observation(self.t, x[rows], y[rows], window[rows], u_ref[rows])
+            action = self.controller.act(obs)
+            u = u_ref.copy()
+            u[rows] = action.u
+        self._pending, self._u_prev = (obs, action, rows), u
         self.t += 1
-        return action
+        return action if rows is None else action._replace(u=u)
 
     def observe_batch(self, y_next: np.ndarray) -> None:
         """The agents' positions ``y_next: (batch, N, 2)`` after the last :meth:`act_batch`."""
         if self._pending is None:
             raise IncorrectOrderError("Incorrect method order: call act before observe.")
-        obs, action = self._pending
-        self.controller.observe(obs, action, y_next)
+        obs, action, rows = self._pending
+        self.controller.observe(obs, action, y_next if rows is None else y_next[rows])
         self._pending = None
 
     def act(self, x, y, u_ref) -> tuple[np.ndarray, StepInfo]:

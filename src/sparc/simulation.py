@@ -109,20 +109,28 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     rec = _Recorder(record, scenario.steps, y.shape[1], system.input_dim) if record else None
     p, v = system.position(x), system.velocity(x, u_prev)
     done = scenario.finished(x, y)
+    first_dead = np.where(done, 0, scenario.steps)  # the first step each episode is not live
+    rows, window = None, 1
     for t in range(scenario.steps):
-        action = runtime.act_batch(x, y, scenario.reference_control(t, x, reference))
+        action = runtime.act_batch(x, y, scenario.reference_control(t, x, reference), rows=rows)
         v_now = system.velocity(x, action.u)
         agent_velocity, agent_state = agent.step(p, v_now if agent.sees_control else v, y, agent_state, noise_rng)
         y_next = y + dt * agent_velocity
         runtime.observe_batch(y_next)
         x_next = system.step(x, action.u, dt)
         p_next = system.position(x_next)
-        tally.step(t, ~done, v_now, scenario.collided(p, p_next, y, y_next), y_next, action)
+        tally.step(t, ~done, v_now, scenario.collided(p, p_next, y, y_next), y_next, action, rows)
         if rec is not None:
             rec.step(t, p, v, y, action)
         x, y = x_next, y_next
         p, v = p_next, system.velocity(x, action.u)
-        done |= scenario.finished(x, y)
+        finished = scenario.finished(x, y) & ~done
+        first_dead[finished] = t + 1
+        done |= finished
+        if controller.rows_independent:
+            if action.horizon_region is not None:
+                window = action.horizon_region.centre.shape[2]
+            rows = _rows_to_act(t + 1, first_dead, window, record)
         if progress is not None:
             progress.update(batch)
         if done.all() and not tally.open_windows():
@@ -130,6 +138,26 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     if rec is not None:
         rec.hold(t + 1, p, v, y, action.u, tally.live_steps)
     return tally.summary(), None if rec is None else rec.trajectories
+
+
+#: The fewest episodes a controller is given once some are dropped (BLAS gives float32 products
+#: of a handful of rows that differ in the last bit from the same rows of a larger batch).
+MIN_ROWS = 64
+
+
+def _rows_to_act(t: int, first_dead: np.ndarray, window: int, record: int) -> np.ndarray | None:
+    """The episodes whose control at step ``t`` can still change a result (None: all of them): those
+    live, those whose last live step's ``window``-step region still waits for positions that this
+    control moves (``t <= first_dead + window - 2``), the ``record`` recorded ones, and as many
+    others as make :data:`MIN_ROWS`. The others' results are final; they get the reference control."""
+    needed = t < first_dead + window - 1
+    needed[:record] = True
+    count = int(needed.sum())
+    if count == len(needed):
+        return None
+    if count < MIN_ROWS:
+        needed[np.flatnonzero(~needed)[:MIN_ROWS - count]] = True
+    return np.flatnonzero(needed)
 
 
 class _Recorder:
