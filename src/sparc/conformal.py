@@ -417,6 +417,8 @@ def _horizon_centres(y, velocity, steps, centre):
     for r in range(velocity.shape[0]):
         for c in range(velocity.shape[1]):
             centre[r, c] = y[r, c % 2] + steps[c] * velocity[r, c]
+
+
 @numba.njit(cache=True, nogil=True)
 def _contains_ring(points, centre, half, start, out):
     """``out[b, i] = all_j (centre - half <= points[:, :, (start + j) % k] <= centre + half)[b, i, j]``."""
