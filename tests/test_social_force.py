@@ -572,7 +572,7 @@ def test_paper_model_keeps_scratch_arrays_per_thread_and_pickles_without_them():
     again, _ = model.step(p, v_car, y, v, np.random.default_rng(1))    # the same scratch arrays, reused
     np.testing.assert_array_equal(first, again)
     copy = pickle.loads(pickle.dumps(model))
-    assert "_local" in copy.__dict__ and not hasattr(copy._local, "pairs")
+    assert "_local" in copy.__dict__ and not hasattr(copy._local, "scratch")
     np.testing.assert_array_equal(copy.step(p, v_car, y, v, np.random.default_rng(1))[0], first)
     results = []                       # threads stepping one model at once get their own scratch arrays
     threads = [threading.Thread(target=lambda: results.append(model.step(p, v_car, y, v, np.random.default_rng(1))[0]))

@@ -220,7 +220,9 @@ def _check_agents(y, velocity, batch: int | None, name: str = "velocity"):
 # ---------------------------------------------------------------------------------------------
 # Compiled kernels. Arithmetic runs in numba, one pedestrian (or pair) at a time, in the order the
 # equations below state it; exp and arccos run as numpy ufuncs between the kernels, so that every
-# result is the same number as numpy's vectorised evaluation of the same equations.
+# result is the same number as numpy's vectorised evaluation of the same equations. A step is
+# two passes over each episode: the geometry (:func:`_vehicle_kernel`, :func:`_pair_cosines_kernel`),
+# numpy's exp and arccos of it, then every force, limit and the velocity (:func:`_step_kernel`).
 
 
 _TINY = 1e-300
@@ -239,6 +241,15 @@ def _heading(vx, vy):
     if speed > 0:
         return vx / speed, vy / speed, speed
     return 1.0, 0.0, speed
+
+
+@numba.njit(cache=True, nogil=True)
+def _frame(vx, vy, c):
+    """:func:`_heading` ``(e_x, e_y)`` of one vehicle, the length ``alpha_x |v_veh|`` of its contour's
+    triangle and the length ``hypot(length, h)`` of the triangle's slanted edges."""
+    ex, ey, speed = _heading(vx, vy)
+    length = c.alpha_x * speed                    # triangle from (x_f, +-h) to its tip (x_f + length, 0)
+    return ex, ey, length, math.hypot(length, 0.5 * c.vehicle_width + c.l_e)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -272,21 +283,21 @@ def _contour(rx, ry, ex, ey, length, edge, c):
 def _contour_kernel(p, vv, y, c, d, n):
     """:func:`_contour` for every episode and pedestrian: ``d: (batch, N)``, ``n: (batch, N, 2)``."""
     for b in range(y.shape[0]):
-        ex, ey, speed = _heading(vv[b, 0], vv[b, 1])
-        length = c.alpha_x * speed                    # triangle from (x_f, +-h) to its tip (x_f + length, 0)
-        edge = math.hypot(length, 0.5 * c.vehicle_width + c.l_e)
+        ex, ey, length, edge = _frame(vv[b, 0], vv[b, 1], c)
         for i in range(y.shape[1]):
             d[b, i], n[b, i, 0], n[b, i, 1] = _contour(y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1], ex, ey, length,
                                                        edge, c)
 
 
 @numba.njit(cache=True, nogil=True)
-def _vehicle_kernel(p, vv, y, v, d, n, e, c, out):
-    """``F_veh`` of :func:`vehicle_force` into ``out: (batch, N, 2)`` from the contour ``d, n`` and
-    ``e = exp(-b_veh (d - R))``."""
+def _vehicle_kernel(p, vv, y, v, c, exponent, n, anisotropy):
+    """The parts of :func:`vehicle_force` before its ``exp``, each ``[b, i]``: ``exponent = -b_veh (d - R)``
+    ``(batch, N)``, the contour's normal ``n`` ``(batch, N, 2)`` and ``A_sin(phi)`` ``(batch, N)``."""
     for b in range(y.shape[0]):
-        ex, ey, _ = _heading(vv[b, 0], vv[b, 1])
+        ex, ey, length, edge = _frame(vv[b, 0], vv[b, 1], c)
         for i in range(y.shape[1]):
+            d, n[b, i, 0], n[b, i, 1] = _contour(y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1], ex, ey, length, edge, c)
+            exponent[b, i] = -c.b_veh * (d - c.radius)
             wx, wy = v[b, i, 0] - vv[b, 0], v[b, i, 1] - vv[b, 1]
             w = math.hypot(wx, wy)
             if w == 0:                                # at rest relative to the vehicle: moving against its heading
@@ -294,9 +305,23 @@ def _vehicle_kernel(p, vv, y, v, d, n, e, c, out):
             gx, gy = p[b, 0] - y[b, i, 0], p[b, 1] - y[b, i, 1]
             g = math.hypot(gx, gy)
             cos_phi = min(max((gx * wx + gy * wy) / (g * w), -1.0), 1.0) if g > 0 else 1.0
-            anisotropy = 1.0 if d[b, i] - c.radius < 0 else c.lambda_veh + (1.0 - c.lambda_veh) * 0.5 * (1.0 + cos_phi)
-            magnitude = c.A_veh * e[b, i] * anisotropy
-            out[b, i, 0], out[b, i, 1] = magnitude * n[b, i, 0], magnitude * n[b, i, 1]
+            anisotropy[b, i] = 1.0 if d - c.radius < 0 else c.lambda_veh + (1.0 - c.lambda_veh) * 0.5 * (1.0 + cos_phi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _vehicle_term(e, n, anisotropy, b, i, c):
+    """``F_veh = A_veh e A_sin n`` of pedestrian ``i`` of episode ``b`` from :func:`_vehicle_kernel`'s
+    arrays, ``e = exp(exponent)``."""
+    magnitude = c.A_veh * e[b, i] * anisotropy[b, i]
+    return magnitude * n[b, i, 0], magnitude * n[b, i, 1]
+
+
+@numba.njit(cache=True, nogil=True)
+def _vehicle_force_kernel(e, n, anisotropy, c, out):
+    """:func:`_vehicle_term` for every episode and pedestrian into ``out: (batch, N, 2)``."""
+    for b in range(out.shape[0]):
+        for i in range(out.shape[1]):
+            out[b, i, 0], out[b, i, 1] = _vehicle_term(e, n, anisotropy, b, i, c)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -310,27 +335,33 @@ def _pair(y, v, b, j, i):
 
 
 @numba.njit(cache=True, nogil=True)
-def _pair_cosines(y, v, cos_u, cos_i, clip_i, speed):
-    """For each unordered pair ``i < j`` (index ``k`` in the row-major order of ``(i, j)``)
-    ``clip(cos psi, -1, 1)``, psi between ``u`` and ``n_ij``, into ``cos_u: (batch, N (N - 1) / 2)``
-    (the same for ``(j, i)``); for each ordered pair ``cos phi_i``, phi_i between ``v_i`` and
-    ``n_ij``, into ``cos_i: (batch, N, N)`` indexed ``[b, j, i]`` and clipped to [-1, 1] into
-    ``clip_i`` (0 on the diagonal and for a zero vector). ``speed: (N,)`` is scratch."""
+def _cos_phi(nx, ny, v, b, i):
+    """``cos phi_i = n . v_i / |v_i|`` (0 for ``v_i = 0``), unclipped."""
+    return (nx * v[b, i, 0] + ny * v[b, i, 1]) / max(math.sqrt(v[b, i, 0] * v[b, i, 0] + v[b, i, 1] * v[b, i, 1]),
+                                                     _TINY)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pair_cosines_kernel(y, v, cos_u, cos_v):
+    """For each unordered pair ``i < j`` (index ``k`` in the row-major order of ``(i, j)``), clipped to
+    [-1, 1]: ``cos psi`` (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) into ``cos_u: (batch, N (N - 1) / 2)``
+    and ``cos phi_i``, ``cos phi_j`` (from ``n_ij`` and ``n_ji``) into ``cos_v: (batch, N (N - 1) / 2, 2)``."""
     agents = y.shape[1]
     for b in range(y.shape[0]):
-        for i in range(agents):
-            speed[i] = max(math.sqrt(v[b, i, 0] * v[b, i, 0] + v[b, i, 1] * v[b, i, 1]), _TINY)
         k = 0
         for i in range(agents):
-            cos_i[b, i, i] = clip_i[b, i, i] = 0.0
             for j in range(i + 1, agents):
                 nx, ny, _, ux, uy = _pair(y, v, b, j, i)
-                cos_i[b, j, i] = (nx * v[b, i, 0] + ny * v[b, i, 1]) / speed[i]
-                cos_i[b, i, j] = ((-nx) * v[b, j, 0] + (-ny) * v[b, j, 1]) / speed[j]
-                clip_i[b, j, i] = min(max(cos_i[b, j, i], -1.0), 1.0)
-                clip_i[b, i, j] = min(max(cos_i[b, i, j], -1.0), 1.0)
                 cos_u[b, k] = min(max((ux * nx + uy * ny) / max(math.sqrt(ux * ux + uy * uy), _TINY), -1.0), 1.0)
+                cos_v[b, k, 0] = min(max(_cos_phi(nx, ny, v, b, i), -1.0), 1.0)
+                cos_v[b, k, 1] = min(max(_cos_phi(-nx, -ny, v, b, j), -1.0), 1.0)
                 k += 1
+
+
+def _pair_angles(cos_u, cos_v, c) -> None:
+    """In place, as numpy ufuncs: ``cos_u -> exp(-lambda_nav psi)`` and ``cos_v -> phi``."""
+    np.exp(np.multiply(-c.lambda_nav, np.arccos(cos_u, out=cos_u), out=cos_u), out=cos_u)
+    np.arccos(cos_v, out=cos_v)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -341,45 +372,47 @@ def _decay(d, d0, magnitude, smoothing):
 
 
 @numba.njit(cache=True, nogil=True)
-def _interaction_kernel(y, v, cos_i, nav_angle, view_angle, c, cos_fov, fx, fy, db, force, s):
-    """``sum_j F_ij`` into ``force: (batch, N, 2)`` and the sparseness into ``s: (batch, N)`` (see
-    :func:`pedestrian_force`, :func:`sparseness`), from :func:`_pair_cosines`' ``cos_i``,
-    ``nav_angle = exp(-lambda_nav psi)`` per unordered pair and ``view_angle = phi_i`` per
-    ordered pair. Each pair is evaluated once (its distance, navigation force and repulsion
-    magnitude are the same from both sides); ``fx, fy, db: (N, N)`` hold the terms and the
-    boundary distances ``[j, i]`` until they are summed over ``j`` in order."""
+def _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, force, s):
+    """``sum_j F_ij`` into ``force[b]: (N, 2)`` and the sparseness into ``s[b]: (N,)`` for episode ``b``
+    (see :func:`pedestrian_force`, :func:`sparseness`), from :func:`_pair_angles`' ``nav_angle[b, k] =
+    exp(-lambda_nav psi)`` and ``view_angle[b, k] = (phi_i, phi_j)``. Each pair is evaluated once (its
+    distance, navigation force and repulsion magnitude are the same from both sides); each pedestrian's
+    terms are added in the order of ``j``, as the sum states them."""
     agents = y.shape[1]
+    for i in range(agents):
+        force[b, i, 0] = force[b, i, 1] = 0.0
+        s[b, i] = np.inf
+    k = 0
+    for i in range(agents):
+        for j in range(i + 1, agents):
+            nx, ny, dc, ux, uy = _pair(y, v, b, j, i)
+            d = dc - 2.0 * c.radius
+            tx, ty = ny, -nx                                    # right of n_ij
+            along = ux * tx + uy * ty
+            nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[b, k] * (
+                1.0 if along > 0 else (-1.0 if along < 0 else 0.0))
+            collide, repel = c.alpha_col * max(-d, 0.0), _decay(d, c.d_rep, c.F_rep, c.sigma_rep)
+            cos_i, cos_j = _cos_phi(nx, ny, v, b, i), _cos_phi(-nx, -ny, v, b, j)
+            radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i))
+            force[b, i, 0] += nav * tx - radial * nx
+            force[b, i, 1] += nav * ty - radial * ny
+            radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_j))
+            force[b, j, 0] += nav * (-ny) - radial * (-nx)     # the pair seen from j: n_ji = -n_ij, t_ji = -t_ij
+            force[b, j, 1] += nav * nx - radial * (-ny)
+            if dc > 0 and d < c.S_range:                        # coincident: no neighbour in view
+                for m, cos_m, angle in ((i, cos_i, view_angle[b, k, 0]), (j, cos_j, view_angle[b, k, 1])):
+                    if cos_m > cos_fov:
+                        weight = 1.0 - c.lambda_S * angle / math.pi
+                        if weight > 0:
+                            s[b, m] = min(s[b, m], d / max(weight, _TINY))
+            k += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, view_angle, force, s):
+    """:func:`_pair_forces` for every episode: ``force: (batch, N, 2)``, ``s: (batch, N)``."""
     for b in range(y.shape[0]):
-        k = 0
-        for i in range(agents):
-            for j in range(i + 1, agents):
-                nx, ny, dc, ux, uy = _pair(y, v, b, j, i)
-                d = dc - 2.0 * c.radius
-                db[j, i] = db[i, j] = d if dc > 0 else np.inf      # coincident: no neighbour in view
-                tx, ty = ny, -nx                                    # right of n_ij
-                along = ux * tx + uy * ty
-                nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[b, k] * (
-                    1.0 if along > 0 else (-1.0 if along < 0 else 0.0))
-                k += 1
-                collide, repel = c.alpha_col * max(-d, 0.0), _decay(d, c.d_rep, c.F_rep, c.sigma_rep)
-                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i[b, j, i]))
-                fx[j, i], fy[j, i] = nav * tx - radial * nx, nav * ty - radial * ny
-                nx, ny, tx, ty = -nx, -ny, -ny, nx                  # the pair seen from j
-                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i[b, i, j]))
-                fx[i, j], fy[i, j] = nav * tx - radial * nx, nav * ty - radial * ny
-        for i in range(agents):
-            sx = sy = 0.0
-            nearest = np.inf
-            for j in range(agents):
-                if j == i:
-                    continue
-                sx += fx[j, i]
-                sy += fy[j, i]
-                if cos_i[b, j, i] > cos_fov and db[j, i] < c.S_range:
-                    weight = 1.0 - c.lambda_S * view_angle[b, j, i] / math.pi
-                    if weight > 0:
-                        nearest = min(nearest, db[j, i] / max(weight, _TINY))
-            force[b, i, 0], force[b, i, 1], s[b, i] = sx, sy, nearest
+        _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, force, s)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -438,14 +471,24 @@ def _scaled(x, y, limit):
 
 
 @numba.njit(cache=True, nogil=True)
-def _velocity_kernel(v, f_veh, f_des, f_ped, v_lim, a_lim, noise, mass, dt, out):
-    """``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + xi)`` into ``out: (batch, N, 2)``."""
-    for b in range(v.shape[0]):
-        for i in range(v.shape[1]):
-            ax, ay = _scaled((f_veh[b, i, 0] + f_des[b, i, 0] + f_ped[b, i, 0]) / mass,
-                             (f_veh[b, i, 1] + f_des[b, i, 1] + f_ped[b, i, 1]) / mass, a_lim[b, i])
-            out[b, i, 0], out[b, i, 1] = _scaled(v[b, i, 0] + dt * ax + noise[b, i, 0],
-                                                 v[b, i, 1] + dt * ay + noise[b, i, 1], v_lim[b, i])
+def _step_kernel(y, v, c, cos_fov, e, n, anisotropy, nav_angle, view_angle, noise, sigma_x, sigma_y,
+                 f_veh, f_des, f_ped, s, v_lim, a_lim, out):
+    """Every force, the limits and the velocity of a step from the geometry (:func:`_vehicle_kernel`,
+    :func:`_pair_angles`), per episode: ``F_veh`` (:func:`_vehicle_term`), ``sum_j F_ij`` and ``S``
+    (:func:`_pair_forces`), ``F_des`` and ``(v_lim, a_lim)`` of ``|F_veh|``, then
+    ``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + (sigma_x, sigma_y) noise)``
+    into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way."""
+    for b in range(y.shape[0]):
+        _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, f_ped, s)
+        for i in range(y.shape[1]):
+            fx, fy = _vehicle_term(e, n, anisotropy, b, i, c)
+            force_norm = math.hypot(fx, fy)
+            gx, gy = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm, c)
+            v_lim[b, i], a_lim[b, i] = _limits(s[b, i], force_norm, c)
+            ax, ay = _scaled((fx + gx + f_ped[b, i, 0]) / c.mass, (fy + gy + f_ped[b, i, 1]) / c.mass, a_lim[b, i])
+            out[b, i, 0], out[b, i, 1] = _scaled(v[b, i, 0] + c.dt * ax + noise[b, i, 0] * sigma_x,
+                                                 v[b, i, 1] + c.dt * ay + noise[b, i, 1] * sigma_y, v_lim[b, i])
+            f_veh[b, i, 0], f_veh[b, i, 1], f_des[b, i, 0], f_des[b, i, 1] = fx, fy, gx, gy
 
 
 # ---------------------------------------------------------------------------------------------
@@ -476,9 +519,9 @@ def contour_distance(vehicle_position, vehicle_velocity, y, *, config: SocialFor
 
 
 def _vehicle_force(p, vv, y, velocity, c):
-    d, n = _contour_distance(p, vv, y, c)
-    out = np.empty(y.shape)
-    _vehicle_kernel(p, vv, y, velocity, d, n, np.exp(-c.b_veh * (d - c.radius)), c, out)
+    e, n, anisotropy, out = np.empty(y.shape[:2]), np.empty(y.shape), np.empty(y.shape[:2]), np.empty(y.shape)
+    _vehicle_kernel(p, vv, y, velocity, c, e, n, anisotropy)
+    _vehicle_force_kernel(np.exp(e, out=e), n, anisotropy, c, out)
     return out
 
 
@@ -534,34 +577,42 @@ def destination_force(y, velocity, vehicle_force_norm, *, config: SocialForceCon
 # Pedestrian interaction and sparseness
 
 
-class _PairBuffers:
-    """Scratch arrays of :func:`_interaction` for one ``(batch, N)``, kept by a model between steps
-    (fresh arrays of a few MB each step cost as much as the arithmetic on them)."""
+class _Scratch:
+    """The arrays one step of :class:`SocialForcePedestrian` works in for one ``(batch, N)``, kept by a
+    model between steps (fresh arrays of a few MB each step cost as much as the arithmetic on them)."""
 
     def __init__(self, batch: int, agents: int):
         pairs = agents * (agents - 1) // 2
         self.shape = (batch, agents)
-        self.cos_u, self.nav_angle = np.empty((batch, pairs)), np.empty((batch, pairs))
-        self.cos_i, self.clip_i, self.view_angle = (np.empty((batch, agents, agents)) for _ in range(3))
-        self.speed, self.scratch = np.empty(agents), [np.empty((agents, agents)) for _ in range(3)]
+        self.e, self.anisotropy, self.s = (np.empty((batch, agents)) for _ in range(3))
+        self.n, self.noise = np.empty((batch, agents, 2)), np.empty((batch, agents, 2))
+        self.nav_angle, self.view_angle = np.empty((batch, pairs)), np.empty((batch, pairs, 2))
+        self.forces = _empty_forces(batch, agents)  # a step returns the velocity only
 
 
-def _interaction(y, velocity, c, buffers: _PairBuffers | None = None):
+def _empty_forces(batch: int, agents: int) -> SocialForces:
+    return SocialForces(*(np.empty((batch, agents, 2)) for _ in range(3)), *(np.empty((batch, agents)) for _ in range(2)))
+
+
+def _cos_fov(c) -> float:
+    """``cos(S_fov / 2)``: a neighbour is in view where ``cos phi_i`` exceeds it."""
+    return math.cos(math.radians(0.5 * c.S_fov))
+
+
+def _interaction(y, velocity, c):
     """Pedestrian-interaction force ``(batch, N, 2)`` and sparseness ``(batch, N)``.
 
-    The cosines of every pair (:func:`_pair_cosines`), then numpy's ``arccos`` and ``exp`` of
-    them, then the forces (:func:`_interaction_kernel`), in ``buffers`` if they have the shape.
-    Ordered pair arrays are ``[b, j, i]`` (neighbour j, then pedestrian i); unordered ones
-    ``[b, k]``. Dividing by ``max(norm, _TINY)`` turns a zero vector into zero.
+    The cosines of every pair (:func:`_pair_cosines_kernel`), their angles (:func:`_pair_angles`),
+    then the forces (:func:`_pair_forces_kernel`). Dividing by ``max(norm, _TINY)`` turns a zero
+    vector into zero.
     """
     batch, agents = y.shape[:2]
-    b = buffers if buffers is not None and buffers.shape == (batch, agents) else _PairBuffers(batch, agents)
-    _pair_cosines(y, velocity, b.cos_u, b.cos_i, b.clip_i, b.speed)
-    np.exp(np.multiply(-c.lambda_nav, np.arccos(b.cos_u, out=b.nav_angle), out=b.nav_angle), out=b.nav_angle)
-    np.arccos(b.clip_i, out=b.view_angle)
+    pairs = agents * (agents - 1) // 2
+    nav_angle, view_angle = np.empty((batch, pairs)), np.empty((batch, pairs, 2))
+    _pair_cosines_kernel(y, velocity, nav_angle, view_angle)
+    _pair_angles(nav_angle, view_angle, c)
     force, s = np.empty(y.shape), np.empty((batch, agents))
-    _interaction_kernel(y, velocity, b.cos_i, b.nav_angle, b.view_angle, c, math.cos(math.radians(0.5 * c.S_fov)),
-                        *b.scratch, force, s)
+    _pair_forces_kernel(y, velocity, c, _cos_fov(c), nav_angle, view_angle, force, s)
     return force, s
 
 
@@ -661,9 +712,10 @@ class SocialForcePedestrian(AgentModel):
         if config is not None and not isinstance(config, SocialForceConfig):
             raise ConfigError(f"config must be a SocialForceConfig; got {type(config).__name__}")
         self.config = config or SocialForceConfig()
-        self._sigma = np.asarray(self.config.sigma, dtype=float)
+        self._sigma = tuple(float(s) for s in self.config.sigma)
         self._parameters = _parameters(self.config)
-        self._local = threading.local()  # each thread's _PairBuffers
+        self._cos_fov = _cos_fov(self._parameters)
+        self._local = threading.local()  # each thread's _Scratch
 
     def __getstate__(self) -> dict:
         """Pickle without the scratch arrays (made again on first use)."""
@@ -676,22 +728,33 @@ class SocialForcePedestrian(AgentModel):
         """Pedestrians at rest: ``(batch, N, 2) -> zeros (batch, N, 2)`` (nothing drawn from ``rng``)."""
         return np.zeros_like(as_array(y0, "y0", shape=(None, None, 2)))
 
-    def _forces(self, p, vv, y, velocity) -> SocialForces:
+    def _scratch(self, shape) -> _Scratch:
+        """This thread's scratch arrays for ``(batch, N)``."""
+        scratch = getattr(self._local, "scratch", None)
+        if scratch is None or scratch.shape != shape:
+            scratch = self._local.scratch = _Scratch(*shape)
+        return scratch
+
+    def _run(self, p, vv, y, velocity, noise, scratch: _Scratch, forces: SocialForces) -> np.ndarray:
+        """The velocity of one step with standard-normal ``noise`` ``(batch, N, 2)``; writes ``forces``."""
         c = self._parameters
-        f_veh = _vehicle_force(p, vv, y, velocity, c)
-        f_norm = np.hypot(f_veh[..., 0], f_veh[..., 1])
-        buffers = getattr(self._local, "pairs", None)
-        if buffers is None or buffers.shape != y.shape[:2]:
-            buffers = self._local.pairs = _PairBuffers(*y.shape[:2])
-        f_ped, s = _interaction(y, velocity, c, buffers)
-        v_lim, a_lim = _motion_limits(s, f_norm, c)
-        return SocialForces(f_veh, _destination_force(y, velocity, f_norm, c), f_ped, v_lim, a_lim)
+        _vehicle_kernel(p, vv, y, velocity, c, scratch.e, scratch.n, scratch.anisotropy)
+        np.exp(scratch.e, out=scratch.e)
+        _pair_cosines_kernel(y, velocity, scratch.nav_angle, scratch.view_angle)
+        _pair_angles(scratch.nav_angle, scratch.view_angle, c)
+        out = np.empty(y.shape)
+        _step_kernel(y, velocity, c, self._cos_fov, scratch.e, scratch.n, scratch.anisotropy, scratch.nav_angle,
+                     scratch.view_angle, noise, *self._sigma, forces.vehicle, forces.destination, forces.pedestrian,
+                     scratch.s, forces.speed_limit, forces.acceleration_limit, out)
+        return out
 
     def forces(self, vehicle_position, vehicle_velocity, y, state) -> SocialForces:
         """Every force term and the limits for positions ``y`` and velocities ``state``, each ``(batch, N, 2)``."""
         p, vv = _check_vehicle(vehicle_position, vehicle_velocity)
         y, state = _check_agents(y, state, p.shape[0], "state")
-        return self._forces(p, vv, y, state)
+        forces = _empty_forces(*y.shape[:2])
+        self._run(p, vv, y, state, np.zeros(y.shape), self._scratch(y.shape[:2]), forces)
+        return forces
 
     def step(self, vehicle_position, vehicle_velocity, y, state, rng: np.random.Generator):
         """One control period: ``(batch, 2), (batch, 2), (batch, N, 2), (batch, N, 2) -> (velocity, next state)``.
@@ -701,13 +764,9 @@ class SocialForcePedestrian(AgentModel):
         """
         p, vv = _check_vehicle(vehicle_position, vehicle_velocity)
         y, state = _check_agents(y, state, p.shape[0], "state")
-        f = self._forces(p, vv, y, state)
-        noise = rng.standard_normal(y.shape) * self._sigma
-        velocity = np.empty(y.shape)
-        _velocity_kernel(state, f.vehicle, f.destination, f.pedestrian, f.speed_limit, f.acceleration_limit, noise,
-                         self.config.mass, self.config.dt, velocity)
+        scratch = self._scratch(y.shape[:2])
+        velocity = self._run(p, vv, y, state, rng.standard_normal(out=scratch.noise), scratch, scratch.forces)
         return velocity, velocity
-
 
     def to_dict(self) -> dict:
         return jsonable({"model": type(self).__name__, **asdict(self.config)})
