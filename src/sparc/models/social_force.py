@@ -270,7 +270,7 @@ def _contour(rx, ry, ex, ey, length, edge, c):
     qy = min(ay, h) if behind else (h * (1.0 - t) if front else h)
     inside = (x - x_f) * mx + (ay - h) * my < 0 if front else (not behind and ay < h)
     dx, dy = x - qx, ay - qy
-    dist = math.hypot(dx, dy)
+    dist = abs(dy) if dx == 0 else (abs(dx) if dy == 0 else math.hypot(dx, dy))   # hypot(x, 0) = |x| exactly
     sign = -1.0 if inside else 1.0
     if dist > 0:
         nx, ny = sign * dx / dist, side * (sign * dy / dist)
@@ -335,33 +335,30 @@ def _pair(y, v, b, j, i):
 
 
 @numba.njit(cache=True, nogil=True)
-def _cos_phi(nx, ny, v, b, i):
-    """``cos phi_i = n . v_i / |v_i|`` (0 for ``v_i = 0``), unclipped."""
-    return (nx * v[b, i, 0] + ny * v[b, i, 1]) / max(math.sqrt(v[b, i, 0] * v[b, i, 0] + v[b, i, 1] * v[b, i, 1]),
-                                                     _TINY)
-
-
-@numba.njit(cache=True, nogil=True)
-def _pair_cosines_kernel(y, v, cos_u, cos_v):
-    """For each unordered pair ``i < j`` (index ``k`` in the row-major order of ``(i, j)``), clipped to
-    [-1, 1]: ``cos psi`` (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) into ``cos_u: (batch, N (N - 1) / 2)``
-    and ``cos phi_i``, ``cos phi_j`` (from ``n_ij`` and ``n_ji``) into ``cos_v: (batch, N (N - 1) / 2, 2)``."""
+def _pair_cosines_kernel(y, v, cos_u, cos_v, clip_v, speed):
+    """For each unordered pair ``i < j`` (index ``k`` in the row-major order of ``(i, j)``): ``cos psi``
+    (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) clipped to [-1, 1] into ``cos_u: (batch, N (N - 1) / 2)``;
+    ``cos phi_i = n_ij . v_i / |v_i|`` and ``cos phi_j = n_ji . v_j / |v_j|`` (0 at rest) into
+    ``cos_v: (batch, N (N - 1) / 2, 2)`` and clipped into ``clip_v`` (same shape). ``speed: (N,)`` is scratch."""
     agents = y.shape[1]
     for b in range(y.shape[0]):
+        for i in range(agents):
+            speed[i] = max(math.sqrt(v[b, i, 0] * v[b, i, 0] + v[b, i, 1] * v[b, i, 1]), _TINY)
         k = 0
         for i in range(agents):
             for j in range(i + 1, agents):
                 nx, ny, _, ux, uy = _pair(y, v, b, j, i)
                 cos_u[b, k] = min(max((ux * nx + uy * ny) / max(math.sqrt(ux * ux + uy * uy), _TINY), -1.0), 1.0)
-                cos_v[b, k, 0] = min(max(_cos_phi(nx, ny, v, b, i), -1.0), 1.0)
-                cos_v[b, k, 1] = min(max(_cos_phi(-nx, -ny, v, b, j), -1.0), 1.0)
+                cos_v[b, k, 0] = (nx * v[b, i, 0] + ny * v[b, i, 1]) / speed[i]
+                cos_v[b, k, 1] = ((-nx) * v[b, j, 0] + (-ny) * v[b, j, 1]) / speed[j]
+                clip_v[b, k, 0], clip_v[b, k, 1] = min(max(cos_v[b, k, 0], -1.0), 1.0), min(max(cos_v[b, k, 1], -1.0), 1.0)
                 k += 1
 
 
-def _pair_angles(cos_u, cos_v, c) -> None:
-    """In place, as numpy ufuncs: ``cos_u -> exp(-lambda_nav psi)`` and ``cos_v -> phi``."""
+def _pair_angles(cos_u, clip_v, c) -> None:
+    """In place, as numpy ufuncs: ``cos_u -> exp(-lambda_nav psi)`` and ``clip_v -> phi``."""
     np.exp(np.multiply(-c.lambda_nav, np.arccos(cos_u, out=cos_u), out=cos_u), out=cos_u)
-    np.arccos(cos_v, out=cos_v)
+    np.arccos(clip_v, out=clip_v)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -372,18 +369,30 @@ def _decay(d, d0, magnitude, smoothing):
 
 
 @numba.njit(cache=True, nogil=True)
-def _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, force, s):
+def _in_view(nearest, cos_phi, angle, d, c, cos_fov):
+    """``min(nearest, d / (1 - lambda_S phi / pi))`` for a neighbour in view (``cos phi > cos_fov``,
+    positive weight) within ``S_range``, else ``nearest``."""
+    if cos_phi > cos_fov:
+        weight = 1.0 - c.lambda_S * angle / math.pi
+        if weight > 0:
+            return min(nearest, d / max(weight, _TINY))
+    return nearest
+
+
+@numba.njit(cache=True, nogil=True)
+def _pair_forces(y, v, b, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
     """``sum_j F_ij`` into ``force[b]: (N, 2)`` and the sparseness into ``s[b]: (N,)`` for episode ``b``
-    (see :func:`pedestrian_force`, :func:`sparseness`), from :func:`_pair_angles`' ``nav_angle[b, k] =
-    exp(-lambda_nav psi)`` and ``view_angle[b, k] = (phi_i, phi_j)``. Each pair is evaluated once (its
-    distance, navigation force and repulsion magnitude are the same from both sides); each pedestrian's
-    terms are added in the order of ``j``, as the sum states them."""
+    (see :func:`pedestrian_force`, :func:`sparseness`), from :func:`_pair_cosines_kernel`'s ``cos_v`` and
+    :func:`_pair_angles`' ``nav_angle[b, k] = exp(-lambda_nav psi)``, ``view_angle[b, k] = (phi_i, phi_j)``.
+    Each pair is evaluated once (its distance, navigation force and repulsion magnitude are the same
+    from both sides); each pedestrian's terms are added in the order of ``j``, as the sum states them."""
     agents = y.shape[1]
     for i in range(agents):
         force[b, i, 0] = force[b, i, 1] = 0.0
         s[b, i] = np.inf
     k = 0
     for i in range(agents):
+        fx, fy, nearest = force[b, i, 0], force[b, i, 1], s[b, i]    # holding the terms of every j < i
         for j in range(i + 1, agents):
             nx, ny, dc, ux, uy = _pair(y, v, b, j, i)
             d = dc - 2.0 * c.radius
@@ -392,27 +401,25 @@ def _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, force, s):
             nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[b, k] * (
                 1.0 if along > 0 else (-1.0 if along < 0 else 0.0))
             collide, repel = c.alpha_col * max(-d, 0.0), _decay(d, c.d_rep, c.F_rep, c.sigma_rep)
-            cos_i, cos_j = _cos_phi(nx, ny, v, b, i), _cos_phi(-nx, -ny, v, b, j)
+            cos_i, cos_j = cos_v[b, k, 0], cos_v[b, k, 1]
             radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i))
-            force[b, i, 0] += nav * tx - radial * nx
-            force[b, i, 1] += nav * ty - radial * ny
+            fx += nav * tx - radial * nx
+            fy += nav * ty - radial * ny
             radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_j))
             force[b, j, 0] += nav * (-ny) - radial * (-nx)     # the pair seen from j: n_ji = -n_ij, t_ji = -t_ij
             force[b, j, 1] += nav * nx - radial * (-ny)
             if dc > 0 and d < c.S_range:                        # coincident: no neighbour in view
-                for m, cos_m, angle in ((i, cos_i, view_angle[b, k, 0]), (j, cos_j, view_angle[b, k, 1])):
-                    if cos_m > cos_fov:
-                        weight = 1.0 - c.lambda_S * angle / math.pi
-                        if weight > 0:
-                            s[b, m] = min(s[b, m], d / max(weight, _TINY))
+                nearest = _in_view(nearest, cos_i, view_angle[b, k, 0], d, c, cos_fov)
+                s[b, j] = _in_view(s[b, j], cos_j, view_angle[b, k, 1], d, c, cos_fov)
             k += 1
+        force[b, i, 0], force[b, i, 1], s[b, i] = fx, fy, nearest
 
 
 @numba.njit(cache=True, nogil=True)
-def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, view_angle, force, s):
+def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
     """:func:`_pair_forces` for every episode: ``force: (batch, N, 2)``, ``s: (batch, N)``."""
     for b in range(y.shape[0]):
-        _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, force, s)
+        _pair_forces(y, v, b, c, cos_fov, nav_angle, cos_v, view_angle, force, s)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -462,27 +469,36 @@ def _destination_kernel(y, v, force_norm, c, out):
             out[b, i, 0], out[b, i, 1] = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm[b, i], c)
 
 
+_UNDER = 1.0 - 1e-12  # x^2 + y^2 < _UNDER L^2 in floating point: |(x, y)| < L, hypot's last bit or not
+
+
 @numba.njit(cache=True, nogil=True)
 def _scaled(x, y, limit):
     """``(x, y)`` scaled down to norm ``<= limit``."""
+    if x * x + y * y < _UNDER * (limit * limit):
+        return x, y
     norm = math.hypot(x, y)
     factor = limit / norm if norm > limit else 1.0
     return x * factor, y * factor
 
 
 @numba.njit(cache=True, nogil=True)
-def _step_kernel(y, v, c, cos_fov, e, n, anisotropy, nav_angle, view_angle, noise, sigma_x, sigma_y,
+def _step_kernel(y, v, c, cos_fov, e, n, anisotropy, nav_angle, cos_v, view_angle, noise, sigma_x, sigma_y,
                  f_veh, f_des, f_ped, s, v_lim, a_lim, out):
     """Every force, the limits and the velocity of a step from the geometry (:func:`_vehicle_kernel`,
     :func:`_pair_angles`), per episode: ``F_veh`` (:func:`_vehicle_term`), ``sum_j F_ij`` and ``S``
     (:func:`_pair_forces`), ``F_des`` and ``(v_lim, a_lim)`` of ``|F_veh|``, then
     ``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + (sigma_x, sigma_y) noise)``
-    into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way."""
+    into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way. Below
+    ``min(F_1, F_v0, F_a0)`` neither ``beta`` nor the limits depend on ``|F_veh|``: there its rounding
+    does not matter, and ``sqrt`` serves for ``hypot``."""
+    flat = _UNDER * min(c.F_1, c.F_v0, c.F_a0) ** 2
     for b in range(y.shape[0]):
-        _pair_forces(y, v, b, c, cos_fov, nav_angle, view_angle, f_ped, s)
+        _pair_forces(y, v, b, c, cos_fov, nav_angle, cos_v, view_angle, f_ped, s)
         for i in range(y.shape[1]):
             fx, fy = _vehicle_term(e, n, anisotropy, b, i, c)
-            force_norm = math.hypot(fx, fy)
+            square = fx * fx + fy * fy
+            force_norm = math.sqrt(square) if square < flat else math.hypot(fx, fy)
             gx, gy = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm, c)
             v_lim[b, i], a_lim[b, i] = _limits(s[b, i], force_norm, c)
             ax, ay = _scaled((fx + gx + f_ped[b, i, 0]) / c.mass, (fy + gy + f_ped[b, i, 1]) / c.mass, a_lim[b, i])
@@ -586,7 +602,9 @@ class _Scratch:
         self.shape = (batch, agents)
         self.e, self.anisotropy, self.s = (np.empty((batch, agents)) for _ in range(3))
         self.n, self.noise = np.empty((batch, agents, 2)), np.empty((batch, agents, 2))
-        self.nav_angle, self.view_angle = np.empty((batch, pairs)), np.empty((batch, pairs, 2))
+        self.nav_angle, self.cos_v, self.view_angle = np.empty((batch, pairs)), *(np.empty((batch, pairs, 2))
+                                                                                  for _ in range(2))
+        self.speed = np.empty(agents)
         self.forces = _empty_forces(batch, agents)  # a step returns the velocity only
 
 
@@ -608,11 +626,11 @@ def _interaction(y, velocity, c):
     """
     batch, agents = y.shape[:2]
     pairs = agents * (agents - 1) // 2
-    nav_angle, view_angle = np.empty((batch, pairs)), np.empty((batch, pairs, 2))
-    _pair_cosines_kernel(y, velocity, nav_angle, view_angle)
+    nav_angle, cos_v, view_angle = np.empty((batch, pairs)), np.empty((batch, pairs, 2)), np.empty((batch, pairs, 2))
+    _pair_cosines_kernel(y, velocity, nav_angle, cos_v, view_angle, np.empty(agents))
     _pair_angles(nav_angle, view_angle, c)
     force, s = np.empty(y.shape), np.empty((batch, agents))
-    _pair_forces_kernel(y, velocity, c, _cos_fov(c), nav_angle, view_angle, force, s)
+    _pair_forces_kernel(y, velocity, c, _cos_fov(c), nav_angle, cos_v, view_angle, force, s)
     return force, s
 
 
@@ -740,11 +758,11 @@ class SocialForcePedestrian(AgentModel):
         c = self._parameters
         _vehicle_kernel(p, vv, y, velocity, c, scratch.e, scratch.n, scratch.anisotropy)
         np.exp(scratch.e, out=scratch.e)
-        _pair_cosines_kernel(y, velocity, scratch.nav_angle, scratch.view_angle)
+        _pair_cosines_kernel(y, velocity, scratch.nav_angle, scratch.cos_v, scratch.view_angle, scratch.speed)
         _pair_angles(scratch.nav_angle, scratch.view_angle, c)
         out = np.empty(y.shape)
         _step_kernel(y, velocity, c, self._cos_fov, scratch.e, scratch.n, scratch.anisotropy, scratch.nav_angle,
-                     scratch.view_angle, noise, *self._sigma, forces.vehicle, forces.destination, forces.pedestrian,
+                     scratch.cos_v, scratch.view_angle, noise, *self._sigma, forces.vehicle, forces.destination, forces.pedestrian,
                      scratch.s, forces.speed_limit, forces.acceleration_limit, out)
         return out
 
