@@ -324,35 +324,44 @@ def _vehicle_force_kernel(e, n, anisotropy, c, out):
             out[b, i, 0], out[b, i, 1] = _vehicle_term(e, n, anisotropy, b, i, c)
 
 
-@numba.njit(cache=True, nogil=True)
-def _pair(y, v, b, j, i):
+# The pair kernels take the pedestrians across episodes, ``y, v: (N, 2, batch)``, and pair arrays
+# ``(N (N - 1) / 2, ..., batch)`` (pair ``k`` in the row-major order of ``(i, j)``, ``i < j``), so that
+# their innermost loop runs over episodes in SIMD lanes; error_model="numpy" (no ZeroDivisionError
+# check, which would stop that) is safe as no divisor is zero: each is ``max(., _TINY)`` or a constant.
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pair(y, v, i, j, b):
     """``n_ij = (y_j - y_i) / |y_j - y_i|``, ``|y_j - y_i|`` and ``u = v_i - v_j`` of one pair (zero
     normal for coincident pedestrians). Swapping ``i`` and ``j`` negates ``n_ij`` and ``u`` exactly."""
-    rx, ry = y[b, j, 0] - y[b, i, 0], y[b, j, 1] - y[b, i, 1]
+    rx, ry = y[j, 0, b] - y[i, 0, b], y[j, 1, b] - y[i, 1, b]
     dc = math.sqrt(rx * rx + ry * ry)
     inv = 1.0 / max(dc, _TINY)
-    return rx * inv, ry * inv, dc, v[b, i, 0] - v[b, j, 0], v[b, i, 1] - v[b, j, 1]
+    return rx * inv, ry * inv, dc, v[i, 0, b] - v[j, 0, b], v[i, 1, b] - v[j, 1, b]
 
 
-@numba.njit(cache=True, nogil=True)
-def _pair_cosines_kernel(y, v, cos_u, cos_v, clip_v, speed):
-    """For each unordered pair ``i < j`` (index ``k`` in the row-major order of ``(i, j)``): ``cos psi``
-    (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) clipped to [-1, 1] into ``cos_u: (batch, N (N - 1) / 2)``;
-    ``cos phi_i = n_ij . v_i / |v_i|`` and ``cos phi_j = n_ji . v_j / |v_j|`` (0 at rest) into
-    ``cos_v: (batch, N (N - 1) / 2, 2)`` and clipped into ``clip_v`` (same shape). ``speed: (N,)`` is scratch."""
-    agents = y.shape[1]
-    for b in range(y.shape[0]):
-        for i in range(agents):
-            speed[i] = max(math.sqrt(v[b, i, 0] * v[b, i, 0] + v[b, i, 1] * v[b, i, 1]), _TINY)
-        k = 0
-        for i in range(agents):
-            for j in range(i + 1, agents):
-                nx, ny, _, ux, uy = _pair(y, v, b, j, i)
-                cos_u[b, k] = min(max((ux * nx + uy * ny) / max(math.sqrt(ux * ux + uy * uy), _TINY), -1.0), 1.0)
-                cos_v[b, k, 0] = (nx * v[b, i, 0] + ny * v[b, i, 1]) / speed[i]
-                cos_v[b, k, 1] = ((-nx) * v[b, j, 0] + (-ny) * v[b, j, 1]) / speed[j]
-                clip_v[b, k, 0], clip_v[b, k, 1] = min(max(cos_v[b, k, 0], -1.0), 1.0), min(max(cos_v[b, k, 1], -1.0), 1.0)
-                k += 1
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _speed(v, i, b):
+    """``max(|v_i|, _TINY)``."""
+    return max(math.sqrt(v[i, 0, b] * v[i, 0, b] + v[i, 1, b] * v[i, 1, b]), _TINY)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pair_cosines_kernel(y, v, cos_u, cos_v, clip_v):
+    """For each pair ``k = (i, j)``: ``cos psi`` (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) clipped
+    to [-1, 1] into ``cos_u: (P, batch)``; ``cos phi_i = n_ij . v_i / |v_i|`` and ``cos phi_j = n_ji . v_j / |v_j|``
+    (0 at rest) into ``cos_v[k, 0], cos_v[k, 1]: (P, 2, batch)`` and clipped into ``clip_v`` (same shape)."""
+    agents, k = y.shape[0], 0
+    for i in range(agents):
+        for j in range(i + 1, agents):
+            for b in range(y.shape[2]):
+                nx, ny, _, ux, uy = _pair(y, v, i, j, b)
+                cos_u[k, b] = min(max((ux * nx + uy * ny) / max(math.sqrt(ux * ux + uy * uy), _TINY), -1.0), 1.0)
+                cos_i = (nx * v[i, 0, b] + ny * v[i, 1, b]) / _speed(v, i, b)
+                cos_j = ((-nx) * v[j, 0, b] + (-ny) * v[j, 1, b]) / _speed(v, j, b)
+                cos_v[k, 0, b], clip_v[k, 0, b] = cos_i, min(max(cos_i, -1.0), 1.0)
+                cos_v[k, 1, b], clip_v[k, 1, b] = cos_j, min(max(cos_j, -1.0), 1.0)
+            k += 1
 
 
 def _pair_angles(cos_u, clip_v, c) -> None:
@@ -361,65 +370,52 @@ def _pair_angles(cos_u, clip_v, c) -> None:
     np.arccos(clip_v, out=clip_v)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _decay(d, d0, magnitude, smoothing):
     """``M / (2 d0) (d0 - d + sqrt((d0 - d)^2 + sigma^2))``: ``M (1 - d / d0)`` smoothed around ``d0``."""
     e = d0 - d
     return (magnitude / (2.0 * d0)) * (e + math.sqrt(e * e + smoothing * smoothing))
 
 
-@numba.njit(cache=True, nogil=True)
-def _in_view(nearest, cos_phi, angle, d, c, cos_fov):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nearer(nearest, cos_phi, angle, d, c, cos_fov):
     """``min(nearest, d / (1 - lambda_S phi / pi))`` for a neighbour in view (``cos phi > cos_fov``,
-    positive weight) within ``S_range``, else ``nearest``."""
-    if cos_phi > cos_fov:
-        weight = 1.0 - c.lambda_S * angle / math.pi
-        if weight > 0:
-            return min(nearest, d / max(weight, _TINY))
-    return nearest
+    positive weight), else ``nearest``."""
+    weight = 1.0 - c.lambda_S * angle / math.pi
+    return min(nearest, d / max(weight, _TINY)) if cos_phi > cos_fov and weight > 0 else nearest
 
 
-@numba.njit(cache=True, nogil=True)
-def _pair_forces(y, v, b, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
-    """``sum_j F_ij`` into ``force[b]: (N, 2)`` and the sparseness into ``s[b]: (N,)`` for episode ``b``
-    (see :func:`pedestrian_force`, :func:`sparseness`), from :func:`_pair_cosines_kernel`'s ``cos_v`` and
-    :func:`_pair_angles`' ``nav_angle[b, k] = exp(-lambda_nav psi)``, ``view_angle[b, k] = (phi_i, phi_j)``.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
+    """``sum_j F_ij`` into ``force: (N, 2, batch)`` and the sparseness into ``s: (N, batch)`` (see
+    :func:`pedestrian_force`, :func:`sparseness`) from :func:`_pair_cosines_kernel`'s ``cos_v`` and
+    :func:`_pair_angles`' ``nav_angle[k] = exp(-lambda_nav psi)``, ``view_angle[k] = (phi_i, phi_j)``.
     Each pair is evaluated once (its distance, navigation force and repulsion magnitude are the same
     from both sides); each pedestrian's terms are added in the order of ``j``, as the sum states them."""
-    agents = y.shape[1]
+    force[:] = 0.0
+    s[:] = np.inf
+    agents, k = y.shape[0], 0
     for i in range(agents):
-        force[b, i, 0] = force[b, i, 1] = 0.0
-        s[b, i] = np.inf
-    k = 0
-    for i in range(agents):
-        fx, fy, nearest = force[b, i, 0], force[b, i, 1], s[b, i]    # holding the terms of every j < i
         for j in range(i + 1, agents):
-            nx, ny, dc, ux, uy = _pair(y, v, b, j, i)
-            d = dc - 2.0 * c.radius
-            tx, ty = ny, -nx                                    # right of n_ij
-            along = ux * tx + uy * ty
-            nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[b, k] * (
-                1.0 if along > 0 else (-1.0 if along < 0 else 0.0))
-            collide, repel = c.alpha_col * max(-d, 0.0), _decay(d, c.d_rep, c.F_rep, c.sigma_rep)
-            cos_i, cos_j = cos_v[b, k, 0], cos_v[b, k, 1]
-            radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i))
-            fx += nav * tx - radial * nx
-            fy += nav * ty - radial * ny
-            radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_j))
-            force[b, j, 0] += nav * (-ny) - radial * (-nx)     # the pair seen from j: n_ji = -n_ij, t_ji = -t_ij
-            force[b, j, 1] += nav * nx - radial * (-ny)
-            if dc > 0 and d < c.S_range:                        # coincident: no neighbour in view
-                nearest = _in_view(nearest, cos_i, view_angle[b, k, 0], d, c, cos_fov)
-                s[b, j] = _in_view(s[b, j], cos_j, view_angle[b, k, 1], d, c, cos_fov)
+            for b in range(y.shape[2]):
+                nx, ny, dc, ux, uy = _pair(y, v, i, j, b)
+                d = dc - 2.0 * c.radius
+                tx, ty = ny, -nx                                    # right of n_ij
+                along = ux * tx + uy * ty
+                nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[k, b] * (
+                    1.0 if along > 0 else (-1.0 if along < 0 else 0.0))
+                collide, repel = c.alpha_col * max(-d, 0.0), _decay(d, c.d_rep, c.F_rep, c.sigma_rep)
+                cos_i, cos_j = cos_v[k, 0, b], cos_v[k, 1, b]
+                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i))
+                force[i, 0, b] += nav * tx - radial * nx
+                force[i, 1, b] += nav * ty - radial * ny
+                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_j))
+                force[j, 0, b] += nav * (-ny) - radial * (-nx)      # seen from j: n_ji = -n_ij, t_ji = -t_ij
+                force[j, 1, b] += nav * nx - radial * (-ny)
+                if dc > 0 and d < c.S_range:                        # coincident: no neighbour in view
+                    s[i, b] = _nearer(s[i, b], cos_i, view_angle[k, 0, b], d, c, cos_fov)
+                    s[j, b] = _nearer(s[j, b], cos_j, view_angle[k, 1, b], d, c, cos_fov)
             k += 1
-        force[b, i, 0], force[b, i, 1], s[b, i] = fx, fy, nearest
-
-
-@numba.njit(cache=True, nogil=True)
-def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
-    """:func:`_pair_forces` for every episode: ``force: (batch, N, 2)``, ``s: (batch, N)``."""
-    for b in range(y.shape[0]):
-        _pair_forces(y, v, b, c, cos_fov, nav_angle, cos_v, view_angle, force, s)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -483,28 +479,31 @@ def _scaled(x, y, limit):
 
 
 @numba.njit(cache=True, nogil=True)
-def _step_kernel(y, v, c, cos_fov, e, n, anisotropy, nav_angle, cos_v, view_angle, noise, sigma_x, sigma_y,
-                 f_veh, f_des, f_ped, s, v_lim, a_lim, out):
+def _step_kernel(y, v, c, e, n, anisotropy, pairs, noise, sigma_x, sigma_y, f_veh, f_des, f_ped, v_lim, a_lim, out):
     """Every force, the limits and the velocity of a step from the geometry (:func:`_vehicle_kernel`,
-    :func:`_pair_angles`), per episode: ``F_veh`` (:func:`_vehicle_term`), ``sum_j F_ij`` and ``S``
-    (:func:`_pair_forces`), ``F_des`` and ``(v_lim, a_lim)`` of ``|F_veh|``, then
+    :func:`_pair_angles`): ``sum_j F_ij`` and ``S`` (:func:`_pair_forces_kernel` on ``pairs``, its
+    arguments after ``c``), then per pedestrian ``F_veh`` (:func:`_vehicle_term`), ``F_des`` and
+    ``(v_lim, a_lim)`` of ``|F_veh|``, and
     ``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + (sigma_x, sigma_y) noise)``
     into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way. Below
     ``min(F_1, F_v0, F_a0)`` neither ``beta`` nor the limits depend on ``|F_veh|``: there its rounding
     does not matter, and ``sqrt`` serves for ``hypot``."""
+    _pair_forces_kernel(pairs[0], pairs[1], c, *pairs[2:])
+    pair_force, s = pairs[-2], pairs[-1]
     flat = _UNDER * min(c.F_1, c.F_v0, c.F_a0) ** 2
     for b in range(y.shape[0]):
-        _pair_forces(y, v, b, c, cos_fov, nav_angle, cos_v, view_angle, f_ped, s)
         for i in range(y.shape[1]):
             fx, fy = _vehicle_term(e, n, anisotropy, b, i, c)
             square = fx * fx + fy * fy
             force_norm = math.sqrt(square) if square < flat else math.hypot(fx, fy)
             gx, gy = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm, c)
-            v_lim[b, i], a_lim[b, i] = _limits(s[b, i], force_norm, c)
-            ax, ay = _scaled((fx + gx + f_ped[b, i, 0]) / c.mass, (fy + gy + f_ped[b, i, 1]) / c.mass, a_lim[b, i])
+            px, py = pair_force[i, 0, b], pair_force[i, 1, b]
+            v_lim[b, i], a_lim[b, i] = _limits(s[i, b], force_norm, c)
+            ax, ay = _scaled((fx + gx + px) / c.mass, (fy + gy + py) / c.mass, a_lim[b, i])
             out[b, i, 0], out[b, i, 1] = _scaled(v[b, i, 0] + c.dt * ax + noise[b, i, 0] * sigma_x,
                                                  v[b, i, 1] + c.dt * ay + noise[b, i, 1] * sigma_y, v_lim[b, i])
             f_veh[b, i, 0], f_veh[b, i, 1], f_des[b, i, 0], f_des[b, i, 1] = fx, fy, gx, gy
+            f_ped[b, i, 0], f_ped[b, i, 1] = px, py
 
 
 # ---------------------------------------------------------------------------------------------
@@ -593,18 +592,36 @@ def destination_force(y, velocity, vehicle_force_norm, *, config: SocialForceCon
 # Pedestrian interaction and sparseness
 
 
+class _Pairs:
+    """The arrays of :func:`_pair_cosines_kernel` and :func:`_pair_forces_kernel` for ``(batch, N)``: the
+    pedestrians across episodes ``y, v: (N, 2, batch)``, the pair arrays, the forces and sparseness."""
+
+    def __init__(self, batch: int, agents: int, cos_fov: float):
+        pairs = agents * (agents - 1) // 2
+        self.y, self.v, self.force = (np.empty((agents, 2, batch)) for _ in range(3))
+        self.nav_angle, self.cos_v, self.view_angle = np.empty((pairs, batch)), *(np.empty((pairs, 2, batch))
+                                                                                  for _ in range(2))
+        self.s, self.cos_fov = np.empty((agents, batch)), cos_fov
+
+    def run(self, y, velocity, c) -> tuple:
+        """The geometry of ``y, velocity: (batch, N, 2)`` and its angles; the arguments of
+        :func:`_pair_forces_kernel`, ``c`` left out."""
+        np.copyto(self.y, y.transpose(1, 2, 0))
+        np.copyto(self.v, velocity.transpose(1, 2, 0))
+        _pair_cosines_kernel(self.y, self.v, self.nav_angle, self.cos_v, self.view_angle)
+        _pair_angles(self.nav_angle, self.view_angle, c)
+        return self.y, self.v, self.cos_fov, self.nav_angle, self.cos_v, self.view_angle, self.force, self.s
+
+
 class _Scratch:
     """The arrays one step of :class:`SocialForcePedestrian` works in for one ``(batch, N)``, kept by a
     model between steps (fresh arrays of a few MB each step cost as much as the arithmetic on them)."""
 
-    def __init__(self, batch: int, agents: int):
-        pairs = agents * (agents - 1) // 2
+    def __init__(self, batch: int, agents: int, cos_fov: float):
         self.shape = (batch, agents)
-        self.e, self.anisotropy, self.s = (np.empty((batch, agents)) for _ in range(3))
+        self.e, self.anisotropy = np.empty((batch, agents)), np.empty((batch, agents))
         self.n, self.noise = np.empty((batch, agents, 2)), np.empty((batch, agents, 2))
-        self.nav_angle, self.cos_v, self.view_angle = np.empty((batch, pairs)), *(np.empty((batch, pairs, 2))
-                                                                                  for _ in range(2))
-        self.speed = np.empty(agents)
+        self.pairs = _Pairs(batch, agents, cos_fov)
         self.forces = _empty_forces(batch, agents)  # a step returns the velocity only
 
 
@@ -624,14 +641,10 @@ def _interaction(y, velocity, c):
     then the forces (:func:`_pair_forces_kernel`). Dividing by ``max(norm, _TINY)`` turns a zero
     vector into zero.
     """
-    batch, agents = y.shape[:2]
-    pairs = agents * (agents - 1) // 2
-    nav_angle, cos_v, view_angle = np.empty((batch, pairs)), np.empty((batch, pairs, 2)), np.empty((batch, pairs, 2))
-    _pair_cosines_kernel(y, velocity, nav_angle, cos_v, view_angle, np.empty(agents))
-    _pair_angles(nav_angle, view_angle, c)
-    force, s = np.empty(y.shape), np.empty((batch, agents))
-    _pair_forces_kernel(y, velocity, c, _cos_fov(c), nav_angle, cos_v, view_angle, force, s)
-    return force, s
+    pairs = _Pairs(*y.shape[:2], _cos_fov(c))
+    args = pairs.run(y, velocity, c)
+    _pair_forces_kernel(*args[:2], c, *args[2:])
+    return pairs.force.transpose(2, 0, 1).copy(), pairs.s.T.copy()
 
 
 def pedestrian_force(y, velocity, *, config: SocialForceConfig | None = None) -> np.ndarray:
@@ -750,7 +763,7 @@ class SocialForcePedestrian(AgentModel):
         """This thread's scratch arrays for ``(batch, N)``."""
         scratch = getattr(self._local, "scratch", None)
         if scratch is None or scratch.shape != shape:
-            scratch = self._local.scratch = _Scratch(*shape)
+            scratch = self._local.scratch = _Scratch(*shape, self._cos_fov)
         return scratch
 
     def _run(self, p, vv, y, velocity, noise, scratch: _Scratch, forces: SocialForces) -> np.ndarray:
@@ -758,12 +771,9 @@ class SocialForcePedestrian(AgentModel):
         c = self._parameters
         _vehicle_kernel(p, vv, y, velocity, c, scratch.e, scratch.n, scratch.anisotropy)
         np.exp(scratch.e, out=scratch.e)
-        _pair_cosines_kernel(y, velocity, scratch.nav_angle, scratch.cos_v, scratch.view_angle, scratch.speed)
-        _pair_angles(scratch.nav_angle, scratch.view_angle, c)
+        pairs = scratch.pairs.run(y, velocity, c)
         out = np.empty(y.shape)
-        _step_kernel(y, velocity, c, self._cos_fov, scratch.e, scratch.n, scratch.anisotropy, scratch.nav_angle,
-                     scratch.cos_v, scratch.view_angle, noise, *self._sigma, forces.vehicle, forces.destination, forces.pedestrian,
-                     scratch.s, forces.speed_limit, forces.acceleration_limit, out)
+        _step_kernel(y, velocity, c, scratch.e, scratch.n, scratch.anisotropy, pairs, noise, *self._sigma, *forces, out)
         return out
 
     def forces(self, vehicle_position, vehicle_velocity, y, state) -> SocialForces:
