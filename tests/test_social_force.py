@@ -582,3 +582,29 @@ def test_paper_model_keeps_scratch_arrays_per_thread_and_pickles_without_them():
     for t in threads:
         t.join()
     assert len(results) == 4 and all(np.array_equal(r, first) for r in results)
+
+
+@pytest.mark.parametrize("agents", [1, 2, 9])
+def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agents):
+    """One step (one compiled pass after numpy's exp/arccos) against vehicle_force, destination_force,
+    pedestrian_force, sparseness and motion_limits composed with the velocity update in numpy, on
+    states with coincident and overlapping pedestrians, pedestrians at rest and stopped vehicles."""
+    p, v_car, y, v = _paper_states(np.random.default_rng(20 + agents), 400, agents)
+    v[80:100] = 0.0                                  # pedestrians at rest
+    model, config = SocialForcePedestrian(), SocialForceConfig()
+    f_veh = vehicle_force(p, v_car, y, v)
+    norm = np.hypot(f_veh[..., 0], f_veh[..., 1])
+    f_des, f_ped = destination_force(y, v, norm), pedestrian_force(y, v)
+    v_lim, a_lim = motion_limits(sparseness(y, v), norm)
+
+    def scaled(x, limit):
+        size = np.hypot(x[..., 0], x[..., 1])
+        return x * np.where(size > limit, limit / np.where(size > 0, size, 1.0), 1.0)[..., None]
+
+    noise = np.random.default_rng(7).standard_normal(y.shape) * config.sigma
+    expected = scaled(v + config.dt * scaled((f_veh + f_des + f_ped) / config.mass, a_lim) + noise, v_lim)
+    got, state = model.step(p, v_car, y, v, np.random.default_rng(7))
+    np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-13)
+    assert state is got
+    for name, g, e in zip(SocialForces._fields, model.forces(p, v_car, y, v), (f_veh, f_des, f_ped, v_lim, a_lim)):
+        np.testing.assert_allclose(g, e, rtol=1e-13, atol=1e-13, err_msg=name)
