@@ -220,7 +220,9 @@ def _check_agents(y, velocity, batch: int | None, name: str = "velocity"):
 # ---------------------------------------------------------------------------------------------
 # Compiled kernels. Arithmetic runs in numba, one pedestrian (or pair) at a time, in the order the
 # equations below state it; exp and arccos run as numpy ufuncs between the kernels, so that every
-# result is the same number as numpy's vectorised evaluation of the same equations.
+# result is the same number as numpy's vectorised evaluation of the same equations. A step is
+# two passes over each episode: the geometry (:func:`_vehicle_kernel`, :func:`_pair_cosines_kernel`),
+# numpy's exp and arccos of it, then every force, limit and the velocity (:func:`_step_kernel`).
 
 
 _TINY = 1e-300
@@ -242,6 +244,15 @@ def _heading(vx, vy):
 
 
 @numba.njit(cache=True, nogil=True)
+def _frame(vx, vy, c):
+    """:func:`_heading` ``(e_x, e_y)`` of one vehicle, the length ``alpha_x |v_veh|`` of its contour's
+    triangle and the length ``hypot(length, h)`` of the triangle's slanted edges."""
+    ex, ey, speed = _heading(vx, vy)
+    length = c.alpha_x * speed                    # triangle from (x_f, +-h) to its tip (x_f + length, 0)
+    return ex, ey, length, math.hypot(length, 0.5 * c.vehicle_width + c.l_e)
+
+
+@numba.njit(cache=True, nogil=True)
 def _contour(rx, ry, ex, ey, length, edge, c):
     """Signed distance and outward normal ``(d, n_x, n_y)`` of one pedestrian at ``r = y - p`` (see
     :func:`contour_distance`) from a vehicle heading ``e`` whose triangle is ``length`` long with
@@ -259,7 +270,7 @@ def _contour(rx, ry, ex, ey, length, edge, c):
     qy = min(ay, h) if behind else (h * (1.0 - t) if front else h)
     inside = (x - x_f) * mx + (ay - h) * my < 0 if front else (not behind and ay < h)
     dx, dy = x - qx, ay - qy
-    dist = math.hypot(dx, dy)
+    dist = abs(dy) if dx == 0 else (abs(dx) if dy == 0 else math.hypot(dx, dy))   # hypot(x, 0) = |x| exactly
     sign = -1.0 if inside else 1.0
     if dist > 0:
         nx, ny = sign * dx / dist, side * (sign * dy / dist)
@@ -272,21 +283,21 @@ def _contour(rx, ry, ex, ey, length, edge, c):
 def _contour_kernel(p, vv, y, c, d, n):
     """:func:`_contour` for every episode and pedestrian: ``d: (batch, N)``, ``n: (batch, N, 2)``."""
     for b in range(y.shape[0]):
-        ex, ey, speed = _heading(vv[b, 0], vv[b, 1])
-        length = c.alpha_x * speed                    # triangle from (x_f, +-h) to its tip (x_f + length, 0)
-        edge = math.hypot(length, 0.5 * c.vehicle_width + c.l_e)
+        ex, ey, length, edge = _frame(vv[b, 0], vv[b, 1], c)
         for i in range(y.shape[1]):
             d[b, i], n[b, i, 0], n[b, i, 1] = _contour(y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1], ex, ey, length,
                                                        edge, c)
 
 
 @numba.njit(cache=True, nogil=True)
-def _vehicle_kernel(p, vv, y, v, d, n, e, c, out):
-    """``F_veh`` of :func:`vehicle_force` into ``out: (batch, N, 2)`` from the contour ``d, n`` and
-    ``e = exp(-b_veh (d - R))``."""
+def _vehicle_kernel(p, vv, y, v, c, exponent, n, anisotropy):
+    """The parts of :func:`vehicle_force` before its ``exp``, each ``[b, i]``: ``exponent = -b_veh (d - R)``
+    ``(batch, N)``, the contour's normal ``n`` ``(batch, N, 2)`` and ``A_sin(phi)`` ``(batch, N)``."""
     for b in range(y.shape[0]):
-        ex, ey, _ = _heading(vv[b, 0], vv[b, 1])
+        ex, ey, length, edge = _frame(vv[b, 0], vv[b, 1], c)
         for i in range(y.shape[1]):
+            d, n[b, i, 0], n[b, i, 1] = _contour(y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1], ex, ey, length, edge, c)
+            exponent[b, i] = -c.b_veh * (d - c.radius)
             wx, wy = v[b, i, 0] - vv[b, 0], v[b, i, 1] - vv[b, 1]
             w = math.hypot(wx, wy)
             if w == 0:                                # at rest relative to the vehicle: moving against its heading
@@ -294,92 +305,117 @@ def _vehicle_kernel(p, vv, y, v, d, n, e, c, out):
             gx, gy = p[b, 0] - y[b, i, 0], p[b, 1] - y[b, i, 1]
             g = math.hypot(gx, gy)
             cos_phi = min(max((gx * wx + gy * wy) / (g * w), -1.0), 1.0) if g > 0 else 1.0
-            anisotropy = 1.0 if d[b, i] - c.radius < 0 else c.lambda_veh + (1.0 - c.lambda_veh) * 0.5 * (1.0 + cos_phi)
-            magnitude = c.A_veh * e[b, i] * anisotropy
-            out[b, i, 0], out[b, i, 1] = magnitude * n[b, i, 0], magnitude * n[b, i, 1]
+            anisotropy[b, i] = 1.0 if d - c.radius < 0 else c.lambda_veh + (1.0 - c.lambda_veh) * 0.5 * (1.0 + cos_phi)
 
 
 @numba.njit(cache=True, nogil=True)
-def _pair(y, v, b, j, i):
+def _vehicle_term(e, n, anisotropy, b, i, c):
+    """``F_veh = A_veh e A_sin n`` of pedestrian ``i`` of episode ``b`` from :func:`_vehicle_kernel`'s
+    arrays, ``e = exp(exponent)``."""
+    magnitude = c.A_veh * e[b, i] * anisotropy[b, i]
+    return magnitude * n[b, i, 0], magnitude * n[b, i, 1]
+
+
+@numba.njit(cache=True, nogil=True)
+def _vehicle_force_kernel(e, n, anisotropy, c, out):
+    """:func:`_vehicle_term` for every episode and pedestrian into ``out: (batch, N, 2)``."""
+    for b in range(out.shape[0]):
+        for i in range(out.shape[1]):
+            out[b, i, 0], out[b, i, 1] = _vehicle_term(e, n, anisotropy, b, i, c)
+
+
+# The pair kernels take the pedestrians across episodes, ``y, v: (N, 2, batch)``, and pair arrays
+# ``(N (N - 1) / 2, ..., batch)`` (pair ``k`` in the row-major order of ``(i, j)``, ``i < j``), so that
+# their innermost loop runs over episodes in SIMD lanes; error_model="numpy" (no ZeroDivisionError
+# check, which would stop that) is safe as no divisor is zero: each is ``max(., _TINY)`` or a constant.
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pair(y, v, i, j, b):
     """``n_ij = (y_j - y_i) / |y_j - y_i|``, ``|y_j - y_i|`` and ``u = v_i - v_j`` of one pair (zero
     normal for coincident pedestrians). Swapping ``i`` and ``j`` negates ``n_ij`` and ``u`` exactly."""
-    rx, ry = y[b, j, 0] - y[b, i, 0], y[b, j, 1] - y[b, i, 1]
+    rx, ry = y[j, 0, b] - y[i, 0, b], y[j, 1, b] - y[i, 1, b]
     dc = math.sqrt(rx * rx + ry * ry)
     inv = 1.0 / max(dc, _TINY)
-    return rx * inv, ry * inv, dc, v[b, i, 0] - v[b, j, 0], v[b, i, 1] - v[b, j, 1]
+    return rx * inv, ry * inv, dc, v[i, 0, b] - v[j, 0, b], v[i, 1, b] - v[j, 1, b]
 
 
-@numba.njit(cache=True, nogil=True)
-def _pair_cosines(y, v, cos_u, cos_i, clip_i, speed):
-    """For each unordered pair ``i < j`` (index ``k`` in the row-major order of ``(i, j)``)
-    ``clip(cos psi, -1, 1)``, psi between ``u`` and ``n_ij``, into ``cos_u: (batch, N (N - 1) / 2)``
-    (the same for ``(j, i)``); for each ordered pair ``cos phi_i``, phi_i between ``v_i`` and
-    ``n_ij``, into ``cos_i: (batch, N, N)`` indexed ``[b, j, i]`` and clipped to [-1, 1] into
-    ``clip_i`` (0 on the diagonal and for a zero vector). ``speed: (N,)`` is scratch."""
-    agents = y.shape[1]
-    for b in range(y.shape[0]):
-        for i in range(agents):
-            speed[i] = max(math.sqrt(v[b, i, 0] * v[b, i, 0] + v[b, i, 1] * v[b, i, 1]), _TINY)
-        k = 0
-        for i in range(agents):
-            cos_i[b, i, i] = clip_i[b, i, i] = 0.0
-            for j in range(i + 1, agents):
-                nx, ny, _, ux, uy = _pair(y, v, b, j, i)
-                cos_i[b, j, i] = (nx * v[b, i, 0] + ny * v[b, i, 1]) / speed[i]
-                cos_i[b, i, j] = ((-nx) * v[b, j, 0] + (-ny) * v[b, j, 1]) / speed[j]
-                clip_i[b, j, i] = min(max(cos_i[b, j, i], -1.0), 1.0)
-                clip_i[b, i, j] = min(max(cos_i[b, i, j], -1.0), 1.0)
-                cos_u[b, k] = min(max((ux * nx + uy * ny) / max(math.sqrt(ux * ux + uy * uy), _TINY), -1.0), 1.0)
-                k += 1
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _speed(v, i, b):
+    """``max(|v_i|, _TINY)``."""
+    return max(math.sqrt(v[i, 0, b] * v[i, 0, b] + v[i, 1, b] * v[i, 1, b]), _TINY)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pair_cosines_kernel(y, v, cos_u, cos_v, clip_v):
+    """For each pair ``k = (i, j)``: ``cos psi`` (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) clipped
+    to [-1, 1] into ``cos_u: (P, batch)``; ``cos phi_i = n_ij . v_i / |v_i|`` and ``cos phi_j = n_ji . v_j / |v_j|``
+    (0 at rest) into ``cos_v[k, 0], cos_v[k, 1]: (P, 2, batch)`` and clipped into ``clip_v`` (same shape)."""
+    agents, k = y.shape[0], 0
+    for i in range(agents):
+        for j in range(i + 1, agents):
+            for b in range(y.shape[2]):
+                nx, ny, _, ux, uy = _pair(y, v, i, j, b)
+                cos_u[k, b] = min(max((ux * nx + uy * ny) / max(math.sqrt(ux * ux + uy * uy), _TINY), -1.0), 1.0)
+                cos_i = (nx * v[i, 0, b] + ny * v[i, 1, b]) / _speed(v, i, b)
+                cos_j = ((-nx) * v[j, 0, b] + (-ny) * v[j, 1, b]) / _speed(v, j, b)
+                cos_v[k, 0, b], clip_v[k, 0, b] = cos_i, min(max(cos_i, -1.0), 1.0)
+                cos_v[k, 1, b], clip_v[k, 1, b] = cos_j, min(max(cos_j, -1.0), 1.0)
+            k += 1
+
+
+def _pair_angles(cos_u, clip_v, c) -> None:
+    """In place, as numpy ufuncs: ``cos_u -> exp(-lambda_nav psi)`` and ``clip_v -> phi``."""
+    np.exp(np.multiply(-c.lambda_nav, np.arccos(cos_u, out=cos_u), out=cos_u), out=cos_u)
+    np.arccos(clip_v, out=clip_v)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _decay(d, d0, magnitude, smoothing):
     """``M / (2 d0) (d0 - d + sqrt((d0 - d)^2 + sigma^2))``: ``M (1 - d / d0)`` smoothed around ``d0``."""
     e = d0 - d
     return (magnitude / (2.0 * d0)) * (e + math.sqrt(e * e + smoothing * smoothing))
 
 
-@numba.njit(cache=True, nogil=True)
-def _interaction_kernel(y, v, cos_i, nav_angle, view_angle, c, cos_fov, fx, fy, db, force, s):
-    """``sum_j F_ij`` into ``force: (batch, N, 2)`` and the sparseness into ``s: (batch, N)`` (see
-    :func:`pedestrian_force`, :func:`sparseness`), from :func:`_pair_cosines`' ``cos_i``,
-    ``nav_angle = exp(-lambda_nav psi)`` per unordered pair and ``view_angle = phi_i`` per
-    ordered pair. Each pair is evaluated once (its distance, navigation force and repulsion
-    magnitude are the same from both sides); ``fx, fy, db: (N, N)`` hold the terms and the
-    boundary distances ``[j, i]`` until they are summed over ``j`` in order."""
-    agents = y.shape[1]
-    for b in range(y.shape[0]):
-        k = 0
-        for i in range(agents):
-            for j in range(i + 1, agents):
-                nx, ny, dc, ux, uy = _pair(y, v, b, j, i)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nearer(nearest, cos_phi, angle, d, c, cos_fov):
+    """``min(nearest, d / (1 - lambda_S phi / pi))`` for a neighbour in view (``cos phi > cos_fov``,
+    positive weight), else ``nearest``."""
+    weight = 1.0 - c.lambda_S * angle / math.pi
+    return min(nearest, d / max(weight, _TINY)) if cos_phi > cos_fov and weight > 0 else nearest
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
+    """``sum_j F_ij`` into ``force: (N, 2, batch)`` and the sparseness into ``s: (N, batch)`` (see
+    :func:`pedestrian_force`, :func:`sparseness`) from :func:`_pair_cosines_kernel`'s ``cos_v`` and
+    :func:`_pair_angles`' ``nav_angle[k] = exp(-lambda_nav psi)``, ``view_angle[k] = (phi_i, phi_j)``.
+    Each pair is evaluated once (its distance, navigation force and repulsion magnitude are the same
+    from both sides); each pedestrian's terms are added in the order of ``j``, as the sum states them."""
+    force[:] = 0.0
+    s[:] = np.inf
+    agents, k = y.shape[0], 0
+    for i in range(agents):
+        for j in range(i + 1, agents):
+            for b in range(y.shape[2]):
+                nx, ny, dc, ux, uy = _pair(y, v, i, j, b)
                 d = dc - 2.0 * c.radius
-                db[j, i] = db[i, j] = d if dc > 0 else np.inf      # coincident: no neighbour in view
                 tx, ty = ny, -nx                                    # right of n_ij
                 along = ux * tx + uy * ty
-                nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[b, k] * (
+                nav = _decay(d, c.d_nav, c.F_nav, c.sigma_nav) * nav_angle[k, b] * (
                     1.0 if along > 0 else (-1.0 if along < 0 else 0.0))
-                k += 1
                 collide, repel = c.alpha_col * max(-d, 0.0), _decay(d, c.d_rep, c.F_rep, c.sigma_rep)
-                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i[b, j, i]))
-                fx[j, i], fy[j, i] = nav * tx - radial * nx, nav * ty - radial * ny
-                nx, ny, tx, ty = -nx, -ny, -ny, nx                  # the pair seen from j
-                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i[b, i, j]))
-                fx[i, j], fy[i, j] = nav * tx - radial * nx, nav * ty - radial * ny
-        for i in range(agents):
-            sx = sy = 0.0
-            nearest = np.inf
-            for j in range(agents):
-                if j == i:
-                    continue
-                sx += fx[j, i]
-                sy += fy[j, i]
-                if cos_i[b, j, i] > cos_fov and db[j, i] < c.S_range:
-                    weight = 1.0 - c.lambda_S * view_angle[b, j, i] / math.pi
-                    if weight > 0:
-                        nearest = min(nearest, db[j, i] / max(weight, _TINY))
-            force[b, i, 0], force[b, i, 1], s[b, i] = sx, sy, nearest
+                cos_i, cos_j = cos_v[k, 0, b], cos_v[k, 1, b]
+                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_i))
+                force[i, 0, b] += nav * tx - radial * nx
+                force[i, 1, b] += nav * ty - radial * ny
+                radial = collide + repel * (c.lambda_rep + (1.0 - c.lambda_rep) * 0.5 * (1.0 + cos_j))
+                force[j, 0, b] += nav * (-ny) - radial * (-nx)      # seen from j: n_ji = -n_ij, t_ji = -t_ij
+                force[j, 1, b] += nav * nx - radial * (-ny)
+                if dc > 0 and d < c.S_range:                        # coincident: no neighbour in view
+                    s[i, b] = _nearer(s[i, b], cos_i, view_angle[k, 0, b], d, c, cos_fov)
+                    s[j, b] = _nearer(s[j, b], cos_j, view_angle[k, 1, b], d, c, cos_fov)
+            k += 1
 
 
 @numba.njit(cache=True, nogil=True)
@@ -429,23 +465,45 @@ def _destination_kernel(y, v, force_norm, c, out):
             out[b, i, 0], out[b, i, 1] = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm[b, i], c)
 
 
+_UNDER = 1.0 - 1e-12  # x^2 + y^2 < _UNDER L^2 in floating point: |(x, y)| < L, hypot's last bit or not
+
+
 @numba.njit(cache=True, nogil=True)
 def _scaled(x, y, limit):
     """``(x, y)`` scaled down to norm ``<= limit``."""
+    if x * x + y * y < _UNDER * (limit * limit):
+        return x, y
     norm = math.hypot(x, y)
     factor = limit / norm if norm > limit else 1.0
     return x * factor, y * factor
 
 
 @numba.njit(cache=True, nogil=True)
-def _velocity_kernel(v, f_veh, f_des, f_ped, v_lim, a_lim, noise, mass, dt, out):
-    """``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + xi)`` into ``out: (batch, N, 2)``."""
-    for b in range(v.shape[0]):
-        for i in range(v.shape[1]):
-            ax, ay = _scaled((f_veh[b, i, 0] + f_des[b, i, 0] + f_ped[b, i, 0]) / mass,
-                             (f_veh[b, i, 1] + f_des[b, i, 1] + f_ped[b, i, 1]) / mass, a_lim[b, i])
-            out[b, i, 0], out[b, i, 1] = _scaled(v[b, i, 0] + dt * ax + noise[b, i, 0],
-                                                 v[b, i, 1] + dt * ay + noise[b, i, 1], v_lim[b, i])
+def _step_kernel(y, v, c, e, n, anisotropy, pairs, noise, sigma_x, sigma_y, f_veh, f_des, f_ped, v_lim, a_lim, out):
+    """Every force, the limits and the velocity of a step from the geometry (:func:`_vehicle_kernel`,
+    :func:`_pair_angles`): ``sum_j F_ij`` and ``S`` (:func:`_pair_forces_kernel` on ``pairs``, its
+    arguments after ``c``), then per pedestrian ``F_veh`` (:func:`_vehicle_term`), ``F_des`` and
+    ``(v_lim, a_lim)`` of ``|F_veh|``, and
+    ``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + (sigma_x, sigma_y) noise)``
+    into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way. Below
+    ``min(F_1, F_v0, F_a0)`` neither ``beta`` nor the limits depend on ``|F_veh|``: there its rounding
+    does not matter, and ``sqrt`` serves for ``hypot``."""
+    _pair_forces_kernel(pairs[0], pairs[1], c, *pairs[2:])
+    pair_force, s = pairs[-2], pairs[-1]
+    flat = _UNDER * min(c.F_1, c.F_v0, c.F_a0) ** 2
+    for b in range(y.shape[0]):
+        for i in range(y.shape[1]):
+            fx, fy = _vehicle_term(e, n, anisotropy, b, i, c)
+            square = fx * fx + fy * fy
+            force_norm = math.sqrt(square) if square < flat else math.hypot(fx, fy)
+            gx, gy = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm, c)
+            px, py = pair_force[i, 0, b], pair_force[i, 1, b]
+            v_lim[b, i], a_lim[b, i] = _limits(s[i, b], force_norm, c)
+            ax, ay = _scaled((fx + gx + px) / c.mass, (fy + gy + py) / c.mass, a_lim[b, i])
+            out[b, i, 0], out[b, i, 1] = _scaled(v[b, i, 0] + c.dt * ax + noise[b, i, 0] * sigma_x,
+                                                 v[b, i, 1] + c.dt * ay + noise[b, i, 1] * sigma_y, v_lim[b, i])
+            f_veh[b, i, 0], f_veh[b, i, 1], f_des[b, i, 0], f_des[b, i, 1] = fx, fy, gx, gy
+            f_ped[b, i, 0], f_ped[b, i, 1] = px, py
 
 
 # ---------------------------------------------------------------------------------------------
@@ -476,9 +534,9 @@ def contour_distance(vehicle_position, vehicle_velocity, y, *, config: SocialFor
 
 
 def _vehicle_force(p, vv, y, velocity, c):
-    d, n = _contour_distance(p, vv, y, c)
-    out = np.empty(y.shape)
-    _vehicle_kernel(p, vv, y, velocity, d, n, np.exp(-c.b_veh * (d - c.radius)), c, out)
+    e, n, anisotropy, out = np.empty(y.shape[:2]), np.empty(y.shape), np.empty(y.shape[:2]), np.empty(y.shape)
+    _vehicle_kernel(p, vv, y, velocity, c, e, n, anisotropy)
+    _vehicle_force_kernel(np.exp(e, out=e), n, anisotropy, c, out)
     return out
 
 
@@ -534,35 +592,59 @@ def destination_force(y, velocity, vehicle_force_norm, *, config: SocialForceCon
 # Pedestrian interaction and sparseness
 
 
-class _PairBuffers:
-    """Scratch arrays of :func:`_interaction` for one ``(batch, N)``, kept by a model between steps
-    (fresh arrays of a few MB each step cost as much as the arithmetic on them)."""
+class _Pairs:
+    """The arrays of :func:`_pair_cosines_kernel` and :func:`_pair_forces_kernel` for ``(batch, N)``: the
+    pedestrians across episodes ``y, v: (N, 2, batch)``, the pair arrays, the forces and sparseness."""
 
-    def __init__(self, batch: int, agents: int):
+    def __init__(self, batch: int, agents: int, cos_fov: float):
         pairs = agents * (agents - 1) // 2
+        self.y, self.v, self.force = (np.empty((agents, 2, batch)) for _ in range(3))
+        self.nav_angle, self.cos_v, self.view_angle = np.empty((pairs, batch)), *(np.empty((pairs, 2, batch))
+                                                                                  for _ in range(2))
+        self.s, self.cos_fov = np.empty((agents, batch)), cos_fov
+
+    def run(self, y, velocity, c) -> tuple:
+        """The geometry of ``y, velocity: (batch, N, 2)`` and its angles; the arguments of
+        :func:`_pair_forces_kernel`, ``c`` left out."""
+        np.copyto(self.y, y.transpose(1, 2, 0))
+        np.copyto(self.v, velocity.transpose(1, 2, 0))
+        _pair_cosines_kernel(self.y, self.v, self.nav_angle, self.cos_v, self.view_angle)
+        _pair_angles(self.nav_angle, self.view_angle, c)
+        return self.y, self.v, self.cos_fov, self.nav_angle, self.cos_v, self.view_angle, self.force, self.s
+
+
+class _Scratch:
+    """The arrays one step of :class:`SocialForcePedestrian` works in for one ``(batch, N)``, kept by a
+    model between steps (fresh arrays of a few MB each step cost as much as the arithmetic on them)."""
+
+    def __init__(self, batch: int, agents: int, cos_fov: float):
         self.shape = (batch, agents)
-        self.cos_u, self.nav_angle = np.empty((batch, pairs)), np.empty((batch, pairs))
-        self.cos_i, self.clip_i, self.view_angle = (np.empty((batch, agents, agents)) for _ in range(3))
-        self.speed, self.scratch = np.empty(agents), [np.empty((agents, agents)) for _ in range(3)]
+        self.e, self.anisotropy = np.empty((batch, agents)), np.empty((batch, agents))
+        self.n, self.noise = np.empty((batch, agents, 2)), np.empty((batch, agents, 2))
+        self.pairs = _Pairs(batch, agents, cos_fov)
+        self.forces = _empty_forces(batch, agents)  # a step returns the velocity only
 
 
-def _interaction(y, velocity, c, buffers: _PairBuffers | None = None):
+def _empty_forces(batch: int, agents: int) -> SocialForces:
+    return SocialForces(*(np.empty((batch, agents, 2)) for _ in range(3)), *(np.empty((batch, agents)) for _ in range(2)))
+
+
+def _cos_fov(c) -> float:
+    """``cos(S_fov / 2)``: a neighbour is in view where ``cos phi_i`` exceeds it."""
+    return math.cos(math.radians(0.5 * c.S_fov))
+
+
+def _interaction(y, velocity, c):
     """Pedestrian-interaction force ``(batch, N, 2)`` and sparseness ``(batch, N)``.
 
-    The cosines of every pair (:func:`_pair_cosines`), then numpy's ``arccos`` and ``exp`` of
-    them, then the forces (:func:`_interaction_kernel`), in ``buffers`` if they have the shape.
-    Ordered pair arrays are ``[b, j, i]`` (neighbour j, then pedestrian i); unordered ones
-    ``[b, k]``. Dividing by ``max(norm, _TINY)`` turns a zero vector into zero.
+    The cosines of every pair (:func:`_pair_cosines_kernel`), their angles (:func:`_pair_angles`),
+    then the forces (:func:`_pair_forces_kernel`). Dividing by ``max(norm, _TINY)`` turns a zero
+    vector into zero.
     """
-    batch, agents = y.shape[:2]
-    b = buffers if buffers is not None and buffers.shape == (batch, agents) else _PairBuffers(batch, agents)
-    _pair_cosines(y, velocity, b.cos_u, b.cos_i, b.clip_i, b.speed)
-    np.exp(np.multiply(-c.lambda_nav, np.arccos(b.cos_u, out=b.nav_angle), out=b.nav_angle), out=b.nav_angle)
-    np.arccos(b.clip_i, out=b.view_angle)
-    force, s = np.empty(y.shape), np.empty((batch, agents))
-    _interaction_kernel(y, velocity, b.cos_i, b.nav_angle, b.view_angle, c, math.cos(math.radians(0.5 * c.S_fov)),
-                        *b.scratch, force, s)
-    return force, s
+    pairs = _Pairs(*y.shape[:2], _cos_fov(c))
+    args = pairs.run(y, velocity, c)
+    _pair_forces_kernel(*args[:2], c, *args[2:])
+    return pairs.force.transpose(2, 0, 1).copy(), pairs.s.T.copy()
 
 
 def pedestrian_force(y, velocity, *, config: SocialForceConfig | None = None) -> np.ndarray:
@@ -661,9 +743,10 @@ class SocialForcePedestrian(AgentModel):
         if config is not None and not isinstance(config, SocialForceConfig):
             raise ConfigError(f"config must be a SocialForceConfig; got {type(config).__name__}")
         self.config = config or SocialForceConfig()
-        self._sigma = np.asarray(self.config.sigma, dtype=float)
+        self._sigma = tuple(float(s) for s in self.config.sigma)
         self._parameters = _parameters(self.config)
-        self._local = threading.local()  # each thread's _PairBuffers
+        self._cos_fov = _cos_fov(self._parameters)
+        self._local = threading.local()  # each thread's _Scratch
 
     def __getstate__(self) -> dict:
         """Pickle without the scratch arrays (made again on first use)."""
@@ -676,22 +759,30 @@ class SocialForcePedestrian(AgentModel):
         """Pedestrians at rest: ``(batch, N, 2) -> zeros (batch, N, 2)`` (nothing drawn from ``rng``)."""
         return np.zeros_like(as_array(y0, "y0", shape=(None, None, 2)))
 
-    def _forces(self, p, vv, y, velocity) -> SocialForces:
+    def _scratch(self, shape) -> _Scratch:
+        """This thread's scratch arrays for ``(batch, N)``."""
+        scratch = getattr(self._local, "scratch", None)
+        if scratch is None or scratch.shape != shape:
+            scratch = self._local.scratch = _Scratch(*shape, self._cos_fov)
+        return scratch
+
+    def _run(self, p, vv, y, velocity, noise, scratch: _Scratch, forces: SocialForces) -> np.ndarray:
+        """The velocity of one step with standard-normal ``noise`` ``(batch, N, 2)``; writes ``forces``."""
         c = self._parameters
-        f_veh = _vehicle_force(p, vv, y, velocity, c)
-        f_norm = np.hypot(f_veh[..., 0], f_veh[..., 1])
-        buffers = getattr(self._local, "pairs", None)
-        if buffers is None or buffers.shape != y.shape[:2]:
-            buffers = self._local.pairs = _PairBuffers(*y.shape[:2])
-        f_ped, s = _interaction(y, velocity, c, buffers)
-        v_lim, a_lim = _motion_limits(s, f_norm, c)
-        return SocialForces(f_veh, _destination_force(y, velocity, f_norm, c), f_ped, v_lim, a_lim)
+        _vehicle_kernel(p, vv, y, velocity, c, scratch.e, scratch.n, scratch.anisotropy)
+        np.exp(scratch.e, out=scratch.e)
+        pairs = scratch.pairs.run(y, velocity, c)
+        out = np.empty(y.shape)
+        _step_kernel(y, velocity, c, scratch.e, scratch.n, scratch.anisotropy, pairs, noise, *self._sigma, *forces, out)
+        return out
 
     def forces(self, vehicle_position, vehicle_velocity, y, state) -> SocialForces:
         """Every force term and the limits for positions ``y`` and velocities ``state``, each ``(batch, N, 2)``."""
         p, vv = _check_vehicle(vehicle_position, vehicle_velocity)
         y, state = _check_agents(y, state, p.shape[0], "state")
-        return self._forces(p, vv, y, state)
+        forces = _empty_forces(*y.shape[:2])
+        self._run(p, vv, y, state, np.zeros(y.shape), self._scratch(y.shape[:2]), forces)
+        return forces
 
     def step(self, vehicle_position, vehicle_velocity, y, state, rng: np.random.Generator):
         """One control period: ``(batch, 2), (batch, 2), (batch, N, 2), (batch, N, 2) -> (velocity, next state)``.
@@ -701,13 +792,9 @@ class SocialForcePedestrian(AgentModel):
         """
         p, vv = _check_vehicle(vehicle_position, vehicle_velocity)
         y, state = _check_agents(y, state, p.shape[0], "state")
-        f = self._forces(p, vv, y, state)
-        noise = rng.standard_normal(y.shape) * self._sigma
-        velocity = np.empty(y.shape)
-        _velocity_kernel(state, f.vehicle, f.destination, f.pedestrian, f.speed_limit, f.acceleration_limit, noise,
-                         self.config.mass, self.config.dt, velocity)
+        scratch = self._scratch(y.shape[:2])
+        velocity = self._run(p, vv, y, state, rng.standard_normal(out=scratch.noise), scratch, scratch.forces)
         return velocity, velocity
-
 
     def to_dict(self) -> dict:
         return jsonable({"model": type(self).__name__, **asdict(self.config)})
