@@ -227,17 +227,133 @@ def test_compiled_path_filter_is_identical_to_the_numpy_implementation(agents):
         assert (~new_res.feasible & ~new_res.fault).sum() > 10            # the bisection ran
 
 
-def test_path_filter_verifies_its_answer(monkeypatch):
-    """A kernel answer whose path comes closer than d_safe is never reported feasible."""
-    import sparc.safety as safety
-    from sparc.conformal import BoxRegion
-    from sparc.models import RoadVehicle1D
+def test_path_filter_verifies_its_answer():
+    """An answer whose path comes closer than d_safe is never reported feasible: it gets the fallback.
+    The kernel checks each row's clearance h against -1e-9 (1 + d_safe + max |centre|), here 7e-9."""
+    from sparc.safety import _checked
 
-    def wrong(p, v0, v1, tau, centre, half, d, ur, lower, upper, fault, fallback, bisections, u, feasible, h):
-        u[:], feasible[:], h[:] = ur, True, -0.5  # keeps u_ref, claims feasible, the path 0.5 m inside the margin
+    centre, args = np.full((1, 2), 5.0), (1.0, 10.0, 0.0, 15.0, 0.0)  # d_safe, u_ref, bounds, fallback
+    assert _checked(10.0, True, np.array([-0.5]), centre, *args) == (0.0, False, True)  # 0.5 m inside the margin
+    assert _checked(10.0, True, np.array([3.0, -6.9e-9]), centre, *args) == (10.0, True, False)  # rounding
+    assert _checked(10.0, True, np.array([3.0, -7.1e-9]), centre, *args) == (0.0, False, True)
+    assert _checked(10.0, True, np.array([np.nan]), centre, *args) == (0.0, False, True)
+    assert _checked(12.0, True, np.array([0.0]), centre, *args) == (12.0, True, True)  # feasible, changed u_ref
 
-    monkeypatch.setattr(safety, "_path_filter", wrong)
-    filt = safety.PathFilter(system=RoadVehicle1D(lane_y=0.0), d_safe=1.0)
-    out = filt(np.zeros((2, 1)), np.full((2, 1), 10.0), BoxRegion(np.full((2, 1, 2), 5.0), np.ones(2)), np.ones(1))
-    assert not out.feasible.any() and out.active.all()
-    np.testing.assert_array_equal(out.u, 0.0)  # the road vehicle's fallback: brake
+
+def _skipped_and_harmless(r, w, half, d, lower, upper):
+    """Which boxes ``_misses`` skips, and which exclude nothing between the bounds (flat arrays)."""
+    import numba
+
+    from sparc.safety import _misses
+
+    @numba.njit
+    def misses(r, w, half, d, lower, upper, out):
+        for i in range(out.size):
+            out[i] = _misses(r[i, 0], r[i, 1], w[i, 0], w[i, 1], half[i, 0], half[i, 1], d[i], lower[i], upper[i])
+
+    skipped = np.empty(len(d), bool)
+    misses(r, w, half, d, lower, upper, skipped)
+    lo, hi = (a[:, 0] for a in excluded_interval(r[:, None], w[:, None], 0.0 * r[:, None], half[:, None], d[:, None]))
+    return skipped, np.isinf(lo) | (hi <= lower) | (lo >= upper), np.isfinite(lo)
+
+
+def _margin(r, w, half, d, lower, upper):
+    return 1e-6 * (np.abs(r).sum(1) + half.sum(1) + d + (np.abs(lower) + np.abs(upper)) * np.abs(w).sum(1))
+
+
+def test_box_miss_test_never_skips_a_box_that_excludes_an_admissible_input():
+    """The kernel solves only for the boxes _misses keeps; those it skips must exclude nothing
+    between the bounds. Lines ending just beyond a side or a corner of the grown box, by about the
+    test's margin m (m depends on r: a few fixed-point steps), coordinates from 1e-3 to 1e7."""
+    rng = np.random.default_rng(11)
+    n = 300_000
+    size = 10.0 ** rng.integers(-3, 8, n)
+    half = rng.uniform(0, 2, (n, 2)) * size[:, None] * (rng.random((n, 1)) > 0.2)
+    d = rng.uniform(0, 3, n) * size * (rng.random(n) > 0.1) * 10.0 ** rng.integers(-12, 1, n)
+    w = rng.normal(size=(n, 2)) * 10.0 ** rng.integers(-3, 4, (n, 1))
+    w[rng.random(n) < 0.5, 1] = 0.0
+    w[rng.random(n) < 0.05, 0] = 0.0
+    lower = rng.uniform(-5, 5, n)
+    upper = lower + rng.exponential(10, n)
+    end = np.where(rng.random(n) < 0.5, lower, upper)
+    extent = half + d[:, None]
+    beyond = rng.choice([1.0, 1 + 1e-12, 1.001, 2.0, 1e3], (n, 1))
+    side = np.where(rng.random((n, 2)) < 0.5, -1.0, 1.0) * np.where(rng.random((n, 1)) < 0.5, [[1.0, 0.0]], [[0.0, 1.0]])
+    side[rng.random(n) < 0.3] = np.sign(rng.normal(size=(2,)))  # corners
+    along = rng.uniform(-1, 1, (n, 2)) * extent
+    r = np.where(side != 0, side * extent, along) - end[:, None] * w
+    for _ in range(4):
+        r = np.where(side != 0, side * (extent + beyond * _margin(r, w, half, d, lower, upper)[:, None]), along)
+        r -= end[:, None] * w
+    skipped, harmless, nonempty = _skipped_and_harmless(r, w, half, d, lower, upper)
+    assert skipped.mean() > 0.2 and (skipped & nonempty).mean() > 0.05
+    assert np.all(harmless[skipped]), np.flatnonzero(skipped & ~harmless)[:5]
+
+
+def test_box_miss_margin_covers_a_corners_rounded_roots():
+    """A lane passing a corner at d + m (d = 0 or tiny): the discriminant of the corner's disc,
+    b^2 - a c, is then -a m^2 but rounds positive by ~eps a |c|^2, which opens a spurious interval
+    around the corner unless m >> sqrt(eps) |c| (a factor 1e-9 in m instead of 1e-6 fails here)."""
+    rng = np.random.default_rng(12)
+    n = 300_000
+    half = rng.uniform(0, 2, (n, 2)) * 10.0 ** rng.integers(-2, 4, (n, 1))
+    d = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(0, 1, n) * 10.0 ** rng.integers(-14, -6, n))
+    w = np.stack([rng.normal(size=n), np.zeros(n)], -1)
+    lower, upper = np.zeros(n), rng.uniform(1, 30, n)
+    r = np.stack([rng.choice([-1, 1], n) * half[:, 0] - rng.uniform(0, 1, n) * upper * w[:, 0], half[:, 1] + d], -1)
+    for _ in range(4):  # the corner is met between the bounds, the lane beyond the top side by 1 to 3 m
+        r[:, 1] = half[:, 1] + d + rng.choice([1.0, 1.5, 3.0], n) * _margin(r, w, half, d, lower, upper)
+    skipped, harmless, _ = _skipped_and_harmless(r, w, half, d, lower, upper)
+    assert skipped.mean() > 0.99
+    assert np.all(harmless[skipped])
+
+
+def _diagonal_vehicle(angle: float) -> FunctionalSystem:
+    """A vehicle driving at speed u in [-2, 15] along the line at ``angle`` through (0, 0.3)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return FunctionalSystem(f=lambda x: np.zeros_like(x), g=lambda x: np.ones((len(x), 1, 1)),
+                            position=lambda x: np.stack([c * x[:, 0], 0.3 + s * x[:, 0]], axis=-1),
+                            position_jacobian=lambda x: np.tile([[[c], [s]]], (len(x), 1, 1)),
+                            u_min=np.array([-2.0]), u_max=np.array([15.0]), state_dim=1)
+
+
+def test_compiled_path_filter_is_identical_to_the_numpy_implementation_on_hard_instances():
+    """Random lanes and diagonal paths, shared and per-box half-widths, infinite half-widths, boxes
+    touching the grown box's side at the input bounds or the lane, zero margins, every kind of fault,
+    with and without the bisection: every output bit for bit as the numpy code's."""
+    old = baseline("safety")
+    rng = np.random.default_rng(21)
+    seen = np.zeros(3, int)  # infeasible, faulty, active rows
+    for trial in range(60):
+        kind = trial % 6
+        system = RoadVehicle1D(lane_y=rng.uniform(-2, 2)) if kind < 3 else _diagonal_vehicle(rng.uniform(0, 2 * np.pi))
+        batch, k = 100, int(rng.integers(1, 60))
+        x = rng.uniform(-5, 30, (batch, 1))
+        lead = rng.uniform(0.05, 2.0, k)
+        centre = np.stack([x + rng.uniform(-10, 40, (batch, k)), rng.uniform(-4, 4, (batch, k))], -1)
+        half = (np.broadcast_to(rng.uniform(0, 2, 2), (k, 2)).copy() if kind == 1
+                else rng.uniform(0, 2, (batch, k, 2)) * (rng.random((batch, k, 1)) > 0.1))
+        d = float(rng.choice([0.0, 0.5, 1.0, 2.5, 5.0]))
+        if kind in (2, 5):  # |p_y - c_y| = h_y + d, and a box's side met exactly at an input bound
+            lane = system.position(np.zeros((1, 1)))[0, 1]
+            touch = rng.random((batch, k)) < 0.5
+            centre[..., 1] = np.where(touch, lane + rng.choice([-1.0, 1.0], (batch, k)) * (half[..., 1] + d),
+                                      centre[..., 1])
+            bound = rng.choice([system.u_min[0], system.u_max[0]], (batch, k))
+            centre[..., 0] = np.where(rng.random((batch, k)) < 0.3, x + lead * bound - half[..., 0] - d,
+                                      centre[..., 0])
+        if kind == 4:
+            half[:, : k // 3, 0] = np.inf
+        u_ref = rng.uniform(-5, 20, (batch, 1))
+        centre[rng.random(batch) < 0.05, 0, rng.integers(0, 2)] = rng.choice([np.nan, np.inf, -np.inf])
+        x[rng.random(batch) < 0.03] = np.nan
+        u_ref[rng.random(batch) < 0.03] = np.inf
+        region = BoxRegion(centre, half)
+        for bisections in (0, 3, 8):
+            new = PathFilter(system=system, d_safe=d, bisections=bisections)(x, u_ref, region, lead)
+            with np.errstate(invalid="ignore"):  # the numpy code adds inf and -inf of a faulty row
+                ref = old.PathFilter(system=system, d_safe=d, bisections=bisections)(x, u_ref, region, lead)
+            for name in new._fields:
+                np.testing.assert_array_equal(getattr(new, name), getattr(ref, name), err_msg=f"{trial} {name}")
+        seen += [(~new.feasible & ~new.fault).sum(), new.fault.sum(), new.active.sum()]
+    assert np.all(seen > 300), seen

@@ -458,6 +458,25 @@ def closest_allowed(u, lower, upper, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
+def _misses(rx, ry, wx, wy, hx, hy, d, lower, upper):
+    """True where a box (``r, w, h, d`` as in :func:`_interval`) excludes no ``u`` between ``lower`` and ``upper``.
+
+    A conservative slab test of the box grown by ``d`` as a rectangle, with no division or root:
+    both ends of ``r + u w``, ``u = lower, upper``, lie at least ``m = 1e-6 (|r_x| + |r_y| + h_x +
+    h_y + d + (|lower| + |upper|)(|w_x| + |w_y|))`` beyond one of its sides (never where ``m`` is
+    not finite: an infinite half-width or bound). The segment is then at least ``m`` from every
+    piece of :func:`_interval`, while rounding moves a slab's ends by ``~1e-16`` of that scale and
+    a corner's roots by at most ``sqrt(13 eps) |c| / |w| < m / (20 |w|)``, ``|c|^2 = c_x^2 + c_y^2
+    + d^2`` (the discriminant ``a (d^2 - dist^2)`` is off by up to ``13 eps a |c|^2``): the interval
+    :func:`_interval` returns is then empty or lies beyond ``lower`` or ``upper``, on one side.
+    """
+    m = 1e-6 * (abs(rx) + abs(ry) + hx + hy + d + (abs(lower) + abs(upper)) * (abs(wx) + abs(wy)))
+    ex, ey = hx + d + m, hy + d + m
+    x0, x1, y0, y1 = rx + lower * wx, rx + upper * wx, ry + lower * wy, ry + upper * wy
+    return m < np.inf and (min(x0, x1) >= ex or max(x0, x1) <= -ex or min(y0, y1) >= ey or max(y0, y1) <= -ey)
+
+
+@numba.njit(cache=True, nogil=True)
 def _path_rows(r, w, half, n, d, u_ref, lower, upper, lo, hi):
     """Excluded intervals of the first ``n`` boxes of one row at margin ``d`` into ``lo, hi`` and the
     closest allowed input."""
@@ -467,59 +486,97 @@ def _path_rows(r, w, half, n, d, u_ref, lower, upper, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fault, fallback, bisections, u, feasible,
-                 h_out):
-    """The path filter on every row, into ``u, feasible: (batch,)`` and the clearance ``h_out:
-    (batch, K)``, the distance from the point met to each box minus ``d_safe`` (see :class:`PathFilter`).
+def _beyond(point, centre, half):
+    """``point - clip(point, centre - half, centre + half)``: how far a coordinate lies outside the box."""
+    return point - min(max(point, centre - half), centre + half)
+
+
+@numba.njit(cache=True, nogil=True)
+def _checked(u, feasible, h, centre, d_safe, u_ref, lower, upper, fallback):
+    """One row's answer after its check: ``(u, feasible, active)``.
+
+    Feasible only where every clearance ``h: (K,)`` is ``>= -tol (1 + d_safe + max |centre|)``
+    (``centre: (K, 2)``, ``tol`` = :data:`FEASIBILITY_TOLERANCE`: rounding passes, a path closer
+    than ``d_safe`` does not), else the ``fallback``; active where not feasible or where ``u``
+    differs from ``clip(u_ref)`` beyond rounding (:func:`_changed`).
+    """
+    clear = True
+    for j in range(h.size):
+        clear = clear and h[j] >= 0.0
+    if not clear:  # h >= 0 passes whatever the scale: it is needed only here
+        top = 0.0
+        for j in range(h.size):
+            top = max(top, abs(centre[j, 0]), abs(centre[j, 1]))
+        clear = True
+        for j in range(h.size):
+            clear = clear and h[j] >= -FEASIBILITY_TOLERANCE * (1.0 + d_safe + top)
+    if feasible and not clear:
+        u = fallback
+    feasible = feasible and clear
+    return u, feasible, not feasible or abs(u - min(max(u_ref, lower), upper)) > FEASIBILITY_TOLERANCE * (1.0 + abs(u))
+
+
+@numba.njit(cache=True, nogil=True)
+def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fallback, bisections, fault, u, feasible,
+                 active, h_out):
+    """The path filter on every row, into ``u, feasible, active: (batch,)`` and the clearance
+    ``h_out: (batch, K)``, the distance from the point met to each box minus ``d_safe`` (see
+    :class:`PathFilter`), each answer checked (:func:`_checked`).
 
     ``p, v0, v1: (batch, 2)``: position and velocity ``v0 + u v1``; ``tau: (K,)``; ``centre,
-    half: (batch, K, 2)``. Box ``k`` is met at ``q_k + u w_k``, ``q_k = p + tau_k v0``,
-    ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get the input of the largest margin
-    found by bisection and ``feasible`` False; ``fallback`` where even margin 0 admits none and
-    on ``fault`` rows (``h_out`` NaN there). The bisection skips the boxes that exclude nothing at
-    ``d_safe``: a smaller margin shrinks every piece of :func:`_interval` (each rounded operation
-    is monotonic), so they exclude nothing there either.
+    half: (batch, K, 2)``; ``fault: (batch,)`` on entry where the state or ``u_ref`` is not finite,
+    on exit also where a centre is not finite or a half-width NaN. Box ``k`` is met at ``q_k + u
+    w_k``, ``q_k = p + tau_k v0``, ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get
+    the input of the largest margin found by bisection and ``feasible`` False; ``fallback`` where
+    even margin 0 admits none and on ``fault`` rows (``h_out`` NaN there).
+
+    Only the boxes :func:`_misses` keeps are solved for: an interval with ``hi <= min(lower,
+    upper)`` or ``lo >= max(lower, upper)`` neither holds ``clip(u_ref)`` nor moves an end of its
+    component that could be admissible (on the side it lies, the component already reaches past
+    the bound), so ``u`` and ``feasible`` are those of every box. The bisection keeps of those
+    the boxes that exclude something at ``d_safe``: a smaller margin shrinks every piece of
+    :func:`_interval` (each rounded operation is monotonic), so the others exclude nothing, or
+    nothing between the bounds, there either. The clearance is that of every box.
     """
     batch, k = centre.shape[0], centre.shape[1]
-    q, r, w, h = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
+    r, w, h = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
     lo, hi = np.empty(k), np.empty(k)
     for b in range(batch):
-        if fault[b]:
-            u[b], feasible[b] = fallback[b], False
+        n, bad = 0, fault[b]
+        for j in range(k):
+            bad = bad or not (math.isfinite(centre[b, j, 0]) and math.isfinite(centre[b, j, 1]))
+            rx, ry = p[b, 0] + tau[j] * v0[b, 0] - centre[b, j, 0], p[b, 1] + tau[j] * v0[b, 1] - centre[b, j, 1]
+            wx, wy, hx, hy = tau[j] * v1[b, 0], tau[j] * v1[b, 1], half[b, j, 0], half[b, j, 1]
+            if not _misses(rx, ry, wx, wy, hx, hy, d_safe, lower, upper):
+                r[n, 0], r[n, 1], w[n, 0], w[n, 1], h[n, 0], h[n, 1] = rx, ry, wx, wy, hx, hy
+                n += 1
+        if bad:
+            fault[b], u[b], feasible[b], active[b] = True, fallback[b], False, True
             h_out[b] = np.nan
             continue
-        for j in range(k):
-            for a in range(2):
-                q[j, a] = p[b, a] + tau[j] * v0[b, a]
-                r[j, a] = q[j, a] - centre[b, j, a]
-                w[j, a] = tau[j] * v1[b, a]
-                h[j, a] = half[b, j, a]
-        u[b], feasible[b] = _path_rows(r, w, h, k, d_safe, u_ref[b], lower, upper, lo, hi)
-        if not feasible[b]:  # bisection on the margin in [0, d_safe], on the boxes excluding something
-            n = 0
-            for j in range(k):
+        ub, ok = _path_rows(r, w, h, n, d_safe, u_ref[b], lower, upper, lo, hi)
+        if not ok:  # bisection on the margin in [0, d_safe], on the boxes excluding something
+            m = 0
+            for j in range(n):
                 if lo[j] < np.inf:
-                    r[n], w[n], h[n] = r[j], w[j], h[j]
-                    n += 1
+                    r[m], w[m], h[m] = r[j], w[j], h[j]
+                    m += 1
             below, above = 0.0, d_safe
-            best, ok = _path_rows(r, w, h, n, 0.0, u_ref[b], lower, upper, lo, hi)
-            best = best if ok else fallback[b]
+            best, found = _path_rows(r, w, h, m, 0.0, u_ref[b], lower, upper, lo, hi)
+            ub = best if found else fallback[b]
             for _ in range(bisections):
                 mid = 0.5 * (below + above)
-                cand, ok = _path_rows(r, w, h, n, mid, u_ref[b], lower, upper, lo, hi)
-                if ok:
-                    best, below = cand, mid
+                cand, found = _path_rows(r, w, h, m, mid, u_ref[b], lower, upper, lo, hi)
+                if found:
+                    ub, below = cand, mid
                 else:
                     above = mid
-            u[b] = best
-            for j in range(k):
-                for a in range(2):
-                    w[j, a] = tau[j] * v1[b, a]
         for j in range(k):  # dist(q + u w, [centre - half, centre + half]), as BoxRegion.distance
-            for a in range(2):
-                point = q[j, a] + u[b] * w[j, a]
-                r[j, a] = point - min(max(point, centre[b, j, a] - half[b, j, a]), centre[b, j, a] + half[b, j, a])
-            h_out[b, j] = math.hypot(r[j, 0], r[j, 1]) - d_safe
+            dx = _beyond(p[b, 0] + tau[j] * v0[b, 0] + ub * (tau[j] * v1[b, 0]), centre[b, j, 0], half[b, j, 0])
+            dy = _beyond(p[b, 1] + tau[j] * v0[b, 1] + ub * (tau[j] * v1[b, 1]), centre[b, j, 1], half[b, j, 1])
+            # math.hypot(x, 0) is |x| exactly, and hypot(0, y) = |y| (NaN and infinities alike)
+            h_out[b, j] = (abs(dy) if dx == 0 else abs(dx) if dy == 0 else math.hypot(dx, dy)) - d_safe
+        u[b], feasible[b], active[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, u_ref[b], lower, upper, fallback[b])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -569,22 +626,16 @@ class PathFilter:
         lower, upper = float(self.system.u_min[0]), float(self.system.u_max[0])
         half = np.broadcast_to(region.half_width, centre.shape)
         # an infinite half-width is a region (the whole line or plane), not a fault; a NaN one is
+        fault = ~(np.isfinite(x).all(axis=1) & np.isfinite(u_ref[:, 0]))  # the kernel adds non-finite centres
         nan_half = np.isnan(region.half_width)
-        fault = ~np.isfinite(x.sum(axis=1) + u_ref[:, 0] + centre.sum(axis=(1, 2)))
         if nan_half.any():
             fault |= np.broadcast_to(nan_half, centre.shape).any(axis=(1, 2))
         sound = np.where(fault[:, None], 0.0, x)
         v0 = self.system.velocity(sound, np.zeros((len(x), 1)))
         v1 = self.system.velocity(sound, np.ones((len(x), 1))) - v0
-        ur = np.where(fault, 0.0, u_ref[:, 0])
         fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))[:, 0]
-        u, feasible, h = np.empty(len(x)), np.empty(len(x), bool), np.empty(centre.shape[:2])
-        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe), ur, lower,
-                     upper, fault, fallback, self.bisections, u, feasible, h)
-        # verified: a feasible input keeps the path d_safe away from every box, up to rounding
-        scale = 1.0 + self.d_safe + np.abs(np.where(np.isfinite(centre), centre, 0.0)).max(axis=(1, 2), initial=0.0)
-        with np.errstate(invalid="ignore"):
-            clear = np.all(h >= -FEASIBILITY_TOLERANCE * scale[:, None], axis=1)
-        u = np.where(feasible & ~fault & ~clear, fallback, u)  # failed the check: the fallback, as any infeasible row
-        ok = feasible & ~fault & clear
-        return FilterResult(u=u[:, None], h=h, active=~ok | _changed(u, ur, lower, upper), feasible=ok, fault=fault)
+        u, feasible, active, h = np.empty(len(x)), np.empty(len(x), bool), np.empty(len(x), bool), np.empty(centre.shape[:2])
+        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe),
+                     np.where(fault, 0.0, u_ref[:, 0]), lower, upper, fallback, self.bisections, fault, u, feasible,
+                     active, h)
+        return FilterResult(u=u[:, None], h=h, active=active, feasible=feasible, fault=fault)
