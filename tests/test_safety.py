@@ -328,3 +328,41 @@ def test_user_barrier_errors():
         SafetyFilter(system=RoadVehicle1D(), d_safe=1.0, barrier=lambda x, r: (x, x))
     with pytest.raises(ValueError, match=re.escape("a user barrier needs relative_degree=1")):
         SafetyFilter(system=RoadVehicle1D(), d_safe=1.0, barrier=_gap_barrier, relative_degree=2)
+
+
+def _bits(a):
+    a = np.asarray(a)
+    return a.view(np.uint64) if a.dtype == float else a
+
+
+@pytest.mark.parametrize("k", [1, 2, 5])
+def test_compiled_one_input_solver_is_identical_to_numpy(k):
+    """One input is solved by compiled loops over the rows: every bit as the numpy code, verified
+    (K = 1: _single_constraint, which serves several inputs; K > 1: the numpy _scalar_input of
+    benchmarks/_baseline.py's commit). Gradients from 1e-300 to 1e300 and zero, exactly tight
+    constraints, signed zeros against the bounds, infinities and NaN."""
+    from baseline import baseline
+    from sparc.safety import _single_constraint, verified
+
+    scalar_input = None if k == 1 else baseline("safety")._scalar_input
+    rng = np.random.default_rng(30 + k)
+    special = np.array([-np.inf, -2.0, -0.0, 0.0, 0.5, np.inf, np.nan])
+    grid = rng.choice(special, (20_000, 2 * k + 1))  # rows of u_ref, a and b
+    for lower, upper in ((0.0, 15.0), (-0.0, 1.0), (-1.0, 0.0), (-rng.uniform(0, 3), rng.uniform(0.1, 3))):
+        batch = 20_000
+        u_ref = rng.uniform(-5, 20, (batch, 1)) * 10.0 ** rng.integers(-3, 3, (batch, 1))
+        A = rng.normal(size=(batch, k, 1)) * 10.0 ** rng.integers(-300, 300, (batch, k, 1))
+        A[rng.random((batch, k)) < 0.1] = 0.0
+        b = rng.normal(scale=6.0, size=(batch, k))
+        tight = rng.random((batch, k)) < 0.3
+        b[tight] = (A[:, :, 0] * rng.choice([lower, upper, 1.0], (batch, k)))[tight]
+        u_ref, b = np.concatenate([u_ref, grid[:, :1]]), np.concatenate([b, grid[:, 1 + k:]])
+        A = np.concatenate([A, grid[:, 1:1 + k, None]])
+        bounds = np.array([lower]), np.array([upper])
+        with np.errstate(all="ignore"):
+            new = solve_cbf_qp(u_ref, A, b, *bounds)
+            ref = verified(_single_constraint(u_ref, A[:, 0], b[:, 0], *bounds) if k == 1
+                           else scalar_input(u_ref, A, b, *bounds), u_ref, A, b, *bounds)
+        for name in new._fields:
+            np.testing.assert_array_equal(_bits(getattr(new, name)), _bits(getattr(ref, name)), err_msg=name)
+        assert min(new.feasible.sum(), (~new.feasible).sum(), (new.active & new.feasible).sum()) > 1000

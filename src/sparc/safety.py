@@ -121,26 +121,92 @@ def _single_constraint(u_ref, a, b, u_min, u_max):
     return QPSolution(u=u, feasible=feasible, active=active, multiplier=2.0 * lam[:, None])
 
 
-def _scalar_input(u_ref, A, b, u_min, u_max):
-    """Several constraints ``a_k u >= b_k`` on one input: intersect the intervals they allow."""
-    a, ur = A[:, :, 0], u_ref[:, 0]
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a -> 0: the bound goes to +-inf
-        ratio = b / a
-    lower_k = np.where(a > 0, ratio, -np.inf)
-    upper_k = np.where(a < 0, ratio, np.inf)
-    k_lo, k_hi = lower_k.argmax(axis=1), upper_k.argmin(axis=1)
-    rows = np.arange(len(b))
-    lower = np.maximum(u_min[0], lower_k[rows, k_lo])
-    upper = np.minimum(u_max[0], upper_k[rows, k_hi])
-    feasible = (lower <= upper) & np.all((a != 0) | (b <= 0), axis=1)
-    u = np.where(feasible, np.clip(ur, lower, upper), np.clip(ur, u_min[0], u_max[0]))
-    # the binding constraint's multiplier, from stationarity 2 (u - u_ref) = mu_k a_k
-    lam = np.zeros(b.shape)
-    for k, binds in ((k_lo, feasible & (u > ur) & (lower_k[rows, k_lo] >= u_min[0])),
-                     (k_hi, feasible & (u < ur) & (upper_k[rows, k_hi] <= u_max[0]))):
-        with np.errstate(over="ignore"):  # a tiny a_k: the bound moved to the box edge, mu -> inf
-            lam[rows[binds], k[binds]] = 2.0 * (u[binds] - ur[binds]) / a[rows[binds], k[binds]]
-    return QPSolution(u=u[:, None], feasible=feasible, active=~feasible | np.any(lam > 0, axis=1), multiplier=lam)
+@numba.njit(cache=True, nogil=True)
+def _clip(x, lower, upper):
+    """``np.clip`` of one float with bounds given once for all rows: a NaN propagates, and on a tie
+    (``0.0`` against ``-0.0``) ``x`` is kept, as numpy does for such bounds."""
+    x = lower if lower > x or math.isnan(lower) else x
+    return upper if upper < x or math.isnan(upper) else x
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip_each(x, lower, upper):
+    """:func:`_clip` for bounds given row by row: on a tie the bound, as numpy does for bound arrays."""
+    x = x if x > lower or math.isnan(x) else lower
+    return x if x < upper or math.isnan(x) else upper
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+def _single_scalar(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
+    """:func:`verified` of :func:`_single_constraint` for one input (``m = 1``), row by row with the
+    same rounded operations: ``u_ref, a, b`` and the outputs ``(batch,)``. The two breakpoints are
+    ``lambda = (lower - u_ref) / a`` and ``(upper - u_ref) / a`` (kept where finite and ``> 0``, else 0),
+    ``phi`` at the second is ``a`` times the corner; ``0.0 +`` is einsum's start of a sum."""
+    tol = FEASIBILITY_TOLERANCE
+    for i in range(u_ref.size):
+        ur, ai, bi = u_ref[i], a[i], b[i]
+        u0 = _clip(ur, lower, upper)
+        corner = upper if ai > 0 else lower
+        active[i] = 0.0 + ai * u0 < bi
+        ok = 0.0 + ai * corner >= bi
+        lam, ui = 0.0, u0
+        if active[i] and ok:
+            s0, s1 = (lower - ur) / ai, (upper - ur) / ai
+            s0 = s0 if math.isfinite(s0) and s0 > 0 else 0.0
+            s1 = s1 if math.isfinite(s1) and s1 > 0 else 0.0
+            s0, s1 = min(s0, s1), max(s0, s1)
+            phi0 = 0.0 + ai * _clip(ur + s0 * ai, lower, upper)
+            if phi0 >= bi:  # the first breakpoint at which phi reaches b
+                lam_lo, phi_lo, lam_hi, phi_hi = 0.0, 0.0 + ai * u0, s0, phi0
+            else:
+                lam_lo, phi_lo, lam_hi, phi_hi = s0, phi0, s1, 0.0 + ai * corner
+            slope = (phi_hi - phi_lo) / (lam_hi - lam_lo) if lam_hi > lam_lo else 0.0
+            lam = lam_lo + (bi - phi_lo) / slope if slope > 0 else lam_hi
+            ui = _clip(ur + lam * ai, lower, upper)
+        term = ai * ui
+        ok = (ok and term - bi >= -tol * (1.0 + abs(bi) + abs(term)) and ui >= lower - tol * (1.0 + abs(lower))
+              and ui <= upper + tol * (1.0 + abs(upper)))
+        u[i], feasible[i], multiplier[i] = ui if ok else u0, ok, 2.0 * lam
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+def _scalar_input(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
+    """Several constraints ``a_k u >= b_k`` on one input, :func:`verified`, row by row: each bounds
+    ``u`` from one side (``u >= b_k / a_k`` where ``a_k > 0``, ``u <= b_k / a_k`` where ``a_k < 0``,
+    ``b_k <= 0`` where ``a_k = 0``); ``u`` is ``u_ref`` clipped to the intersection of those intervals
+    with the box. ``u_ref, u, feasible, active: (batch,)``, ``a, b, multiplier: (batch, K)``; the
+    binding constraint's multiplier from stationarity ``2 (u - u_ref) = mu_k a_k``. The same
+    rounded operations as numpy's: the tightest bounds are its ``argmax`` / ``argmin`` (the first,
+    a NaN before all), met with the box by ``np.maximum`` / ``np.minimum`` (a NaN propagates, on a
+    tie the bound of the constraint)."""
+    tol = FEASIBILITY_TOLERANCE
+    for i in range(u_ref.size):
+        ur, k_lo, k_hi, low, high, sound = u_ref[i], 0, 0, -np.inf, np.inf, True
+        for k in range(a.shape[1]):
+            ratio = b[i, k] / a[i, k]
+            low_k, high_k = ratio if a[i, k] > 0 else -np.inf, ratio if a[i, k] < 0 else np.inf
+            if k == 0 or (not math.isnan(low) and not low_k <= low):
+                k_lo, low = k, low_k
+            if k == 0 or (not math.isnan(high) and not high_k >= high):
+                k_hi, high = k, high_k
+            sound = sound and (a[i, k] != 0 or b[i, k] <= 0)
+        box = _clip(ur, lower, upper)
+        lo_i = lower if lower > low or math.isnan(lower) else low
+        hi_i = upper if upper < high or math.isnan(upper) else high
+        ok = lo_i <= hi_i and sound
+        ui = _clip_each(ur, lo_i, hi_i) if ok else box
+        multiplier[i] = 0.0
+        if ok and ui > ur and low >= lower:
+            multiplier[i, k_lo] = 2.0 * (ui - ur) / a[i, k_lo]
+        if ok and ui < ur and high <= upper:
+            multiplier[i, k_hi] = 2.0 * (ui - ur) / a[i, k_hi]
+        binds = False
+        for k in range(a.shape[1]):
+            term = a[i, k] * ui
+            ok = ok and term - b[i, k] >= -tol * (1.0 + abs(b[i, k]) + abs(term))
+            binds = binds or multiplier[i, k] > 0
+        ok = ok and ui >= lower - tol * (1.0 + abs(lower)) and ui <= upper + tol * (1.0 + abs(upper))
+        u[i], feasible[i], active[i] = ui if ok else box, ok, not (lo_i <= hi_i and sound) or binds
 
 
 def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndarray,
@@ -157,6 +223,9 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
     * one input (``m = 1``), any ``K``: each constraint bounds ``u`` from one side; ``u`` is
       ``u_ref`` clipped to the intersection of those intervals with the box.
 
+    One input is solved by compiled loops over the rows (:func:`_single_scalar`,
+    :func:`_scalar_input`), one constraint on several inputs by numpy (:func:`_single_constraint`).
+
     The multipliers ``(batch, K)`` are those of the stated problem (stationarity
     ``2 (u - u_ref) = A^T mu + box terms``). Every answer is checked against its constraints
     (:func:`verified`) before it is called feasible. Where no admissible ``u`` meets every constraint,
@@ -167,10 +236,18 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
     if u_ref.shape != (batch, m) or b.shape != (batch, k):
         raise ShapeError(f"u_ref must be (batch, m) = ({batch}, {m}) and b (batch, K) = ({batch}, {k}); "
                          f"got {u_ref.shape} and {b.shape}")
-    if k == 1:
+    if k == 1 and m > 1:
         return verified(_single_constraint(u_ref, A[:, 0], b[:, 0], u_min, u_max), u_ref, A, b, u_min, u_max)
-    if m == 1:
-        return verified(_scalar_input(u_ref, A, b, u_min, u_max), u_ref, A, b, u_min, u_max)
+    if m == 1:  # compiled, row by row
+        u, multiplier = np.empty(batch), np.empty((batch, k))
+        feasible, active = np.empty(batch, bool), np.empty(batch, bool)
+        rows = (np.ascontiguousarray(u_ref[:, 0], dtype=float), np.ascontiguousarray(A[:, :, 0], dtype=float),
+                np.ascontiguousarray(b, dtype=float), float(u_min[0]), float(u_max[0]))
+        if k == 1:
+            _single_scalar(rows[0], rows[1][:, 0], rows[2][:, 0], *rows[3:], u, feasible, active, multiplier[:, 0])
+        else:
+            _scalar_input(*rows, u, feasible, active, multiplier)
+        return QPSolution(u=u[:, None], feasible=feasible, active=active, multiplier=multiplier)
     raise ValueError(f"the exact solver handles one constraint or one input; got K={k} constraints and "
                      f"m={m} inputs (use the 'daqp' backend)")
 
