@@ -121,26 +121,92 @@ def _single_constraint(u_ref, a, b, u_min, u_max):
     return QPSolution(u=u, feasible=feasible, active=active, multiplier=2.0 * lam[:, None])
 
 
-def _scalar_input(u_ref, A, b, u_min, u_max):
-    """Several constraints ``a_k u >= b_k`` on one input: intersect the intervals they allow."""
-    a, ur = A[:, :, 0], u_ref[:, 0]
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # a -> 0: the bound goes to +-inf
-        ratio = b / a
-    lower_k = np.where(a > 0, ratio, -np.inf)
-    upper_k = np.where(a < 0, ratio, np.inf)
-    k_lo, k_hi = lower_k.argmax(axis=1), upper_k.argmin(axis=1)
-    rows = np.arange(len(b))
-    lower = np.maximum(u_min[0], lower_k[rows, k_lo])
-    upper = np.minimum(u_max[0], upper_k[rows, k_hi])
-    feasible = (lower <= upper) & np.all((a != 0) | (b <= 0), axis=1)
-    u = np.where(feasible, np.clip(ur, lower, upper), np.clip(ur, u_min[0], u_max[0]))
-    # the binding constraint's multiplier, from stationarity 2 (u - u_ref) = mu_k a_k
-    lam = np.zeros(b.shape)
-    for k, binds in ((k_lo, feasible & (u > ur) & (lower_k[rows, k_lo] >= u_min[0])),
-                     (k_hi, feasible & (u < ur) & (upper_k[rows, k_hi] <= u_max[0]))):
-        with np.errstate(over="ignore"):  # a tiny a_k: the bound moved to the box edge, mu -> inf
-            lam[rows[binds], k[binds]] = 2.0 * (u[binds] - ur[binds]) / a[rows[binds], k[binds]]
-    return QPSolution(u=u[:, None], feasible=feasible, active=~feasible | np.any(lam > 0, axis=1), multiplier=lam)
+@numba.njit(cache=True, nogil=True)
+def _clip(x, lower, upper):
+    """``np.clip`` of one float with bounds given once for all rows: a NaN propagates, and on a tie
+    (``0.0`` against ``-0.0``) ``x`` is kept, as numpy does for such bounds."""
+    x = lower if lower > x or math.isnan(lower) else x
+    return upper if upper < x or math.isnan(upper) else x
+
+
+@numba.njit(cache=True, nogil=True)
+def _clip_each(x, lower, upper):
+    """:func:`_clip` for bounds given row by row: on a tie the bound, as numpy does for bound arrays."""
+    x = x if x > lower or math.isnan(x) else lower
+    return x if x < upper or math.isnan(x) else upper
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+def _single_scalar(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
+    """:func:`verified` of :func:`_single_constraint` for one input (``m = 1``), row by row with the
+    same rounded operations: ``u_ref, a, b`` and the outputs ``(batch,)``. The two breakpoints are
+    ``lambda = (lower - u_ref) / a`` and ``(upper - u_ref) / a`` (kept where finite and ``> 0``, else 0),
+    ``phi`` at the second is ``a`` times the corner; ``0.0 +`` is einsum's start of a sum."""
+    tol = FEASIBILITY_TOLERANCE
+    for i in range(u_ref.size):
+        ur, ai, bi = u_ref[i], a[i], b[i]
+        u0 = _clip(ur, lower, upper)
+        corner = upper if ai > 0 else lower
+        active[i] = 0.0 + ai * u0 < bi
+        ok = 0.0 + ai * corner >= bi
+        lam, ui = 0.0, u0
+        if active[i] and ok:
+            s0, s1 = (lower - ur) / ai, (upper - ur) / ai
+            s0 = s0 if math.isfinite(s0) and s0 > 0 else 0.0
+            s1 = s1 if math.isfinite(s1) and s1 > 0 else 0.0
+            s0, s1 = min(s0, s1), max(s0, s1)
+            phi0 = 0.0 + ai * _clip(ur + s0 * ai, lower, upper)
+            if phi0 >= bi:  # the first breakpoint at which phi reaches b
+                lam_lo, phi_lo, lam_hi, phi_hi = 0.0, 0.0 + ai * u0, s0, phi0
+            else:
+                lam_lo, phi_lo, lam_hi, phi_hi = s0, phi0, s1, 0.0 + ai * corner
+            slope = (phi_hi - phi_lo) / (lam_hi - lam_lo) if lam_hi > lam_lo else 0.0
+            lam = lam_lo + (bi - phi_lo) / slope if slope > 0 else lam_hi
+            ui = _clip(ur + lam * ai, lower, upper)
+        term = ai * ui
+        ok = (ok and term - bi >= -tol * (1.0 + abs(bi) + abs(term)) and ui >= lower - tol * (1.0 + abs(lower))
+              and ui <= upper + tol * (1.0 + abs(upper)))
+        u[i], feasible[i], multiplier[i] = ui if ok else u0, ok, 2.0 * lam
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+def _scalar_input(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
+    """Several constraints ``a_k u >= b_k`` on one input, :func:`verified`, row by row: each bounds
+    ``u`` from one side (``u >= b_k / a_k`` where ``a_k > 0``, ``u <= b_k / a_k`` where ``a_k < 0``,
+    ``b_k <= 0`` where ``a_k = 0``); ``u`` is ``u_ref`` clipped to the intersection of those intervals
+    with the box. ``u_ref, u, feasible, active: (batch,)``, ``a, b, multiplier: (batch, K)``; the
+    binding constraint's multiplier from stationarity ``2 (u - u_ref) = mu_k a_k``. The same
+    rounded operations as numpy's: the tightest bounds are its ``argmax`` / ``argmin`` (the first,
+    a NaN before all), met with the box by ``np.maximum`` / ``np.minimum`` (a NaN propagates, on a
+    tie the bound of the constraint)."""
+    tol = FEASIBILITY_TOLERANCE
+    for i in range(u_ref.size):
+        ur, k_lo, k_hi, low, high, sound = u_ref[i], 0, 0, -np.inf, np.inf, True
+        for k in range(a.shape[1]):
+            ratio = b[i, k] / a[i, k]
+            low_k, high_k = ratio if a[i, k] > 0 else -np.inf, ratio if a[i, k] < 0 else np.inf
+            if k == 0 or (not math.isnan(low) and not low_k <= low):
+                k_lo, low = k, low_k
+            if k == 0 or (not math.isnan(high) and not high_k >= high):
+                k_hi, high = k, high_k
+            sound = sound and (a[i, k] != 0 or b[i, k] <= 0)
+        box = _clip(ur, lower, upper)
+        lo_i = lower if lower > low or math.isnan(lower) else low
+        hi_i = upper if upper < high or math.isnan(upper) else high
+        ok = lo_i <= hi_i and sound
+        ui = _clip_each(ur, lo_i, hi_i) if ok else box
+        multiplier[i] = 0.0
+        if ok and ui > ur and low >= lower:
+            multiplier[i, k_lo] = 2.0 * (ui - ur) / a[i, k_lo]
+        if ok and ui < ur and high <= upper:
+            multiplier[i, k_hi] = 2.0 * (ui - ur) / a[i, k_hi]
+        binds = False
+        for k in range(a.shape[1]):
+            term = a[i, k] * ui
+            ok = ok and term - b[i, k] >= -tol * (1.0 + abs(b[i, k]) + abs(term))
+            binds = binds or multiplier[i, k] > 0
+        ok = ok and ui >= lower - tol * (1.0 + abs(lower)) and ui <= upper + tol * (1.0 + abs(upper))
+        u[i], feasible[i], active[i] = ui if ok else box, ok, not (lo_i <= hi_i and sound) or binds
 
 
 def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndarray,
@@ -157,6 +223,9 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
     * one input (``m = 1``), any ``K``: each constraint bounds ``u`` from one side; ``u`` is
       ``u_ref`` clipped to the intersection of those intervals with the box.
 
+    One input is solved by compiled loops over the rows (:func:`_single_scalar`,
+    :func:`_scalar_input`), one constraint on several inputs by numpy (:func:`_single_constraint`).
+
     The multipliers ``(batch, K)`` are those of the stated problem (stationarity
     ``2 (u - u_ref) = A^T mu + box terms``). Every answer is checked against its constraints
     (:func:`verified`) before it is called feasible. Where no admissible ``u`` meets every constraint,
@@ -167,10 +236,18 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
     if u_ref.shape != (batch, m) or b.shape != (batch, k):
         raise ShapeError(f"u_ref must be (batch, m) = ({batch}, {m}) and b (batch, K) = ({batch}, {k}); "
                          f"got {u_ref.shape} and {b.shape}")
-    if k == 1:
+    if k == 1 and m > 1:
         return verified(_single_constraint(u_ref, A[:, 0], b[:, 0], u_min, u_max), u_ref, A, b, u_min, u_max)
-    if m == 1:
-        return verified(_scalar_input(u_ref, A, b, u_min, u_max), u_ref, A, b, u_min, u_max)
+    if m == 1:  # compiled, row by row
+        u, multiplier = np.empty(batch), np.empty((batch, k))
+        feasible, active = np.empty(batch, bool), np.empty(batch, bool)
+        rows = (np.ascontiguousarray(u_ref[:, 0], dtype=float), np.ascontiguousarray(A[:, :, 0], dtype=float),
+                np.ascontiguousarray(b, dtype=float), float(u_min[0]), float(u_max[0]))
+        if k == 1:
+            _single_scalar(rows[0], rows[1][:, 0], rows[2][:, 0], *rows[3:], u, feasible, active, multiplier[:, 0])
+        else:
+            _scalar_input(*rows, u, feasible, active, multiplier)
+        return QPSolution(u=u[:, None], feasible=feasible, active=active, multiplier=multiplier)
     raise ValueError(f"the exact solver handles one constraint or one input; got K={k} constraints and "
                      f"m={m} inputs (use the 'daqp' backend)")
 
@@ -458,6 +535,25 @@ def closest_allowed(u, lower, upper, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
+def _misses(rx, ry, wx, wy, hx, hy, d, lower, upper):
+    """True where a box (``r, w, h, d`` as in :func:`_interval`) excludes no ``u`` between ``lower`` and ``upper``.
+
+    A conservative slab test of the box grown by ``d`` as a rectangle, with no division or root:
+    both ends of ``r + u w``, ``u = lower, upper``, lie at least ``m = 1e-6 (|r_x| + |r_y| + h_x +
+    h_y + d + (|lower| + |upper|)(|w_x| + |w_y|))`` beyond one of its sides (never where ``m`` is
+    not finite: an infinite half-width or bound). The segment is then at least ``m`` from every
+    piece of :func:`_interval`, while rounding moves a slab's ends by ``~1e-16`` of that scale and
+    a corner's roots by at most ``sqrt(13 eps) |c| / |w| < m / (20 |w|)``, ``|c|^2 = c_x^2 + c_y^2
+    + d^2`` (the discriminant ``a (d^2 - dist^2)`` is off by up to ``13 eps a |c|^2``): the interval
+    :func:`_interval` returns is then empty or lies beyond ``lower`` or ``upper``, on one side.
+    """
+    m = 1e-6 * (abs(rx) + abs(ry) + hx + hy + d + (abs(lower) + abs(upper)) * (abs(wx) + abs(wy)))
+    ex, ey = hx + d + m, hy + d + m
+    x0, x1, y0, y1 = rx + lower * wx, rx + upper * wx, ry + lower * wy, ry + upper * wy
+    return m < np.inf and (min(x0, x1) >= ex or max(x0, x1) <= -ex or min(y0, y1) >= ey or max(y0, y1) <= -ey)
+
+
+@numba.njit(cache=True, nogil=True)
 def _path_rows(r, w, half, n, d, u_ref, lower, upper, lo, hi):
     """Excluded intervals of the first ``n`` boxes of one row at margin ``d`` into ``lo, hi`` and the
     closest allowed input."""
@@ -467,59 +563,97 @@ def _path_rows(r, w, half, n, d, u_ref, lower, upper, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fault, fallback, bisections, u, feasible,
-                 h_out):
-    """The path filter on every row, into ``u, feasible: (batch,)`` and the clearance ``h_out:
-    (batch, K)``, the distance from the point met to each box minus ``d_safe`` (see :class:`PathFilter`).
+def _beyond(point, centre, half):
+    """``point - clip(point, centre - half, centre + half)``: how far a coordinate lies outside the box."""
+    return point - min(max(point, centre - half), centre + half)
+
+
+@numba.njit(cache=True, nogil=True)
+def _checked(u, feasible, h, centre, d_safe, u_ref, lower, upper, fallback):
+    """One row's answer after its check: ``(u, feasible, active)``.
+
+    Feasible only where every clearance ``h: (K,)`` is ``>= -tol (1 + d_safe + max |centre|)``
+    (``centre: (K, 2)``, ``tol`` = :data:`FEASIBILITY_TOLERANCE`: rounding passes, a path closer
+    than ``d_safe`` does not), else the ``fallback``; active where not feasible or where ``u``
+    differs from ``clip(u_ref)`` beyond rounding (:func:`_changed`).
+    """
+    clear = True
+    for j in range(h.size):
+        clear = clear and h[j] >= 0.0
+    if not clear:  # h >= 0 passes whatever the scale: it is needed only here
+        top = 0.0
+        for j in range(h.size):
+            top = max(top, abs(centre[j, 0]), abs(centre[j, 1]))
+        clear = True
+        for j in range(h.size):
+            clear = clear and h[j] >= -FEASIBILITY_TOLERANCE * (1.0 + d_safe + top)
+    if feasible and not clear:
+        u = fallback
+    feasible = feasible and clear
+    return u, feasible, not feasible or abs(u - min(max(u_ref, lower), upper)) > FEASIBILITY_TOLERANCE * (1.0 + abs(u))
+
+
+@numba.njit(cache=True, nogil=True)
+def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fallback, bisections, fault, u, feasible,
+                 active, h_out):
+    """The path filter on every row, into ``u, feasible, active: (batch,)`` and the clearance
+    ``h_out: (batch, K)``, the distance from the point met to each box minus ``d_safe`` (see
+    :class:`PathFilter`), each answer checked (:func:`_checked`).
 
     ``p, v0, v1: (batch, 2)``: position and velocity ``v0 + u v1``; ``tau: (K,)``; ``centre,
-    half: (batch, K, 2)``. Box ``k`` is met at ``q_k + u w_k``, ``q_k = p + tau_k v0``,
-    ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get the input of the largest margin
-    found by bisection and ``feasible`` False; ``fallback`` where even margin 0 admits none and
-    on ``fault`` rows (``h_out`` NaN there). The bisection skips the boxes that exclude nothing at
-    ``d_safe``: a smaller margin shrinks every piece of :func:`_interval` (each rounded operation
-    is monotonic), so they exclude nothing there either.
+    half: (batch, K, 2)``; ``fault: (batch,)`` on entry where the state or ``u_ref`` is not finite,
+    on exit also where a centre is not finite or a half-width NaN. Box ``k`` is met at ``q_k + u
+    w_k``, ``q_k = p + tau_k v0``, ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get
+    the input of the largest margin found by bisection and ``feasible`` False; ``fallback`` where
+    even margin 0 admits none and on ``fault`` rows (``h_out`` NaN there).
+
+    Only the boxes :func:`_misses` keeps are solved for: an interval with ``hi <= min(lower,
+    upper)`` or ``lo >= max(lower, upper)`` neither holds ``clip(u_ref)`` nor moves an end of its
+    component that could be admissible (on the side it lies, the component already reaches past
+    the bound), so ``u`` and ``feasible`` are those of every box. The bisection keeps of those
+    the boxes that exclude something at ``d_safe``: a smaller margin shrinks every piece of
+    :func:`_interval` (each rounded operation is monotonic), so the others exclude nothing, or
+    nothing between the bounds, there either. The clearance is that of every box.
     """
     batch, k = centre.shape[0], centre.shape[1]
-    q, r, w, h = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
+    r, w, h = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
     lo, hi = np.empty(k), np.empty(k)
     for b in range(batch):
-        if fault[b]:
-            u[b], feasible[b] = fallback[b], False
+        n, bad = 0, fault[b]
+        for j in range(k):
+            bad = bad or not (math.isfinite(centre[b, j, 0]) and math.isfinite(centre[b, j, 1]))
+            rx, ry = p[b, 0] + tau[j] * v0[b, 0] - centre[b, j, 0], p[b, 1] + tau[j] * v0[b, 1] - centre[b, j, 1]
+            wx, wy, hx, hy = tau[j] * v1[b, 0], tau[j] * v1[b, 1], half[b, j, 0], half[b, j, 1]
+            if not _misses(rx, ry, wx, wy, hx, hy, d_safe, lower, upper):
+                r[n, 0], r[n, 1], w[n, 0], w[n, 1], h[n, 0], h[n, 1] = rx, ry, wx, wy, hx, hy
+                n += 1
+        if bad:
+            fault[b], u[b], feasible[b], active[b] = True, fallback[b], False, True
             h_out[b] = np.nan
             continue
-        for j in range(k):
-            for a in range(2):
-                q[j, a] = p[b, a] + tau[j] * v0[b, a]
-                r[j, a] = q[j, a] - centre[b, j, a]
-                w[j, a] = tau[j] * v1[b, a]
-                h[j, a] = half[b, j, a]
-        u[b], feasible[b] = _path_rows(r, w, h, k, d_safe, u_ref[b], lower, upper, lo, hi)
-        if not feasible[b]:  # bisection on the margin in [0, d_safe], on the boxes excluding something
-            n = 0
-            for j in range(k):
+        ub, ok = _path_rows(r, w, h, n, d_safe, u_ref[b], lower, upper, lo, hi)
+        if not ok:  # bisection on the margin in [0, d_safe], on the boxes excluding something
+            m = 0
+            for j in range(n):
                 if lo[j] < np.inf:
-                    r[n], w[n], h[n] = r[j], w[j], h[j]
-                    n += 1
+                    r[m], w[m], h[m] = r[j], w[j], h[j]
+                    m += 1
             below, above = 0.0, d_safe
-            best, ok = _path_rows(r, w, h, n, 0.0, u_ref[b], lower, upper, lo, hi)
-            best = best if ok else fallback[b]
+            best, found = _path_rows(r, w, h, m, 0.0, u_ref[b], lower, upper, lo, hi)
+            ub = best if found else fallback[b]
             for _ in range(bisections):
                 mid = 0.5 * (below + above)
-                cand, ok = _path_rows(r, w, h, n, mid, u_ref[b], lower, upper, lo, hi)
-                if ok:
-                    best, below = cand, mid
+                cand, found = _path_rows(r, w, h, m, mid, u_ref[b], lower, upper, lo, hi)
+                if found:
+                    ub, below = cand, mid
                 else:
                     above = mid
-            u[b] = best
-            for j in range(k):
-                for a in range(2):
-                    w[j, a] = tau[j] * v1[b, a]
         for j in range(k):  # dist(q + u w, [centre - half, centre + half]), as BoxRegion.distance
-            for a in range(2):
-                point = q[j, a] + u[b] * w[j, a]
-                r[j, a] = point - min(max(point, centre[b, j, a] - half[b, j, a]), centre[b, j, a] + half[b, j, a])
-            h_out[b, j] = math.hypot(r[j, 0], r[j, 1]) - d_safe
+            dx = _beyond(p[b, 0] + tau[j] * v0[b, 0] + ub * (tau[j] * v1[b, 0]), centre[b, j, 0], half[b, j, 0])
+            dy = _beyond(p[b, 1] + tau[j] * v0[b, 1] + ub * (tau[j] * v1[b, 1]), centre[b, j, 1], half[b, j, 1])
+            # math.hypot(x, 0) is |x| exactly, and hypot(0, y) = |y| (NaN and infinities alike)
+            h_out[b, j] = (abs(dy) if dx == 0 else abs(dx) if dy == 0 else math.hypot(dx, dy)) - d_safe
+        u[b], feasible[b], active[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, u_ref[b], lower, upper, fallback[b])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -569,22 +703,16 @@ class PathFilter:
         lower, upper = float(self.system.u_min[0]), float(self.system.u_max[0])
         half = np.broadcast_to(region.half_width, centre.shape)
         # an infinite half-width is a region (the whole line or plane), not a fault; a NaN one is
+        fault = ~(np.isfinite(x).all(axis=1) & np.isfinite(u_ref[:, 0]))  # the kernel adds non-finite centres
         nan_half = np.isnan(region.half_width)
-        fault = ~np.isfinite(x.sum(axis=1) + u_ref[:, 0] + centre.sum(axis=(1, 2)))
         if nan_half.any():
             fault |= np.broadcast_to(nan_half, centre.shape).any(axis=(1, 2))
         sound = np.where(fault[:, None], 0.0, x)
         v0 = self.system.velocity(sound, np.zeros((len(x), 1)))
         v1 = self.system.velocity(sound, np.ones((len(x), 1))) - v0
-        ur = np.where(fault, 0.0, u_ref[:, 0])
         fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))[:, 0]
-        u, feasible, h = np.empty(len(x)), np.empty(len(x), bool), np.empty(centre.shape[:2])
-        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe), ur, lower,
-                     upper, fault, fallback, self.bisections, u, feasible, h)
-        # verified: a feasible input keeps the path d_safe away from every box, up to rounding
-        scale = 1.0 + self.d_safe + np.abs(np.where(np.isfinite(centre), centre, 0.0)).max(axis=(1, 2), initial=0.0)
-        with np.errstate(invalid="ignore"):
-            clear = np.all(h >= -FEASIBILITY_TOLERANCE * scale[:, None], axis=1)
-        u = np.where(feasible & ~fault & ~clear, fallback, u)  # failed the check: the fallback, as any infeasible row
-        ok = feasible & ~fault & clear
-        return FilterResult(u=u[:, None], h=h, active=~ok | _changed(u, ur, lower, upper), feasible=ok, fault=fault)
+        u, feasible, active, h = np.empty(len(x)), np.empty(len(x), bool), np.empty(len(x), bool), np.empty(centre.shape[:2])
+        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe),
+                     np.where(fault, 0.0, u_ref[:, 0]), lower, upper, fallback, self.bisections, fault, u, feasible,
+                     active, h)
+        return FilterResult(u=u[:, None], h=h, active=active, feasible=feasible, fault=fault)
