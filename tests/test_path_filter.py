@@ -278,7 +278,8 @@ def test_box_miss_test_never_skips_a_box_that_excludes_an_admissible_input():
     end = np.where(rng.random(n) < 0.5, lower, upper)
     extent = half + d[:, None]
     beyond = rng.choice([1.0, 1 + 1e-12, 1.001, 2.0, 1e3], (n, 1))
-    side = np.where(rng.random((n, 2)) < 0.5, -1.0, 1.0) * np.where(rng.random((n, 1)) < 0.5, [[1.0, 0.0]], [[0.0, 1.0]])
+    axis = np.where(rng.random((n, 1)) < 0.5, [[1.0, 0.0]], [[0.0, 1.0]])
+    side = np.where(rng.random((n, 2)) < 0.5, -1.0, 1.0) * axis
     side[rng.random(n) < 0.3] = np.sign(rng.normal(size=(2,)))  # corners
     along = rng.uniform(-1, 1, (n, 2)) * extent
     r = np.where(side != 0, side * extent, along) - end[:, None] * w

@@ -601,8 +601,8 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
     :class:`PathFilter`), each answer checked (:func:`_checked`).
 
     ``p, v0, v1: (batch, 2)``: position and velocity ``v0 + u v1``; ``tau: (K,)``; ``centre,
-    half: (batch, K, 2)``; ``fault: (batch,)`` on entry where the state or ``u_ref`` is not finite,
-    on exit also where a centre is not finite or a half-width NaN. Box ``k`` is met at ``q_k + u
+    half: (batch, K, 2)``; ``fault: (batch,)`` on entry where the state or ``u_ref`` is not finite
+    or a half-width is NaN, on exit also where a centre is not finite. Box ``k`` is met at ``q_k + u
     w_k``, ``q_k = p + tau_k v0``, ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get
     the input of the largest margin found by bisection and ``feasible`` False; ``fallback`` where
     even margin 0 admits none and on ``fault`` rows (``h_out`` NaN there).
@@ -653,7 +653,8 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
             dy = _beyond(p[b, 1] + tau[j] * v0[b, 1] + ub * (tau[j] * v1[b, 1]), centre[b, j, 1], half[b, j, 1])
             # math.hypot(x, 0) is |x| exactly, and hypot(0, y) = |y| (NaN and infinities alike)
             h_out[b, j] = (abs(dy) if dx == 0 else abs(dx) if dy == 0 else math.hypot(dx, dy)) - d_safe
-        u[b], feasible[b], active[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, u_ref[b], lower, upper, fallback[b])
+        u[b], feasible[b], active[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, u_ref[b], lower, upper,
+                                                fallback[b])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -711,7 +712,8 @@ class PathFilter:
         v0 = self.system.velocity(sound, np.zeros((len(x), 1)))
         v1 = self.system.velocity(sound, np.ones((len(x), 1))) - v0
         fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))[:, 0]
-        u, feasible, active, h = np.empty(len(x)), np.empty(len(x), bool), np.empty(len(x), bool), np.empty(centre.shape[:2])
+        u, h = np.empty(len(x)), np.empty(centre.shape[:2])
+        feasible, active = np.empty(len(x), bool), np.empty(len(x), bool)
         _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe),
                      np.where(fault, 0.0, u_ref[:, 0]), lower, upper, fallback, self.bisections, fault, u, feasible,
                      active, h)
