@@ -511,7 +511,10 @@ def bench_authors_full(cfg: BenchConfig) -> list[dict]:
             code, _, stderr, _ = _run_subprocess(cmd)
             if code != 0:
                 raise RuntimeError(f"sparc benchmark authors exited with status {code}: {stderr.strip()[-2000:]}")
-            doc = json.loads(next(out.glob("authors*.json")).read_text())
+            found = sorted(out.glob("authors*.json"))
+            if not found:
+                raise RuntimeError(f"sparc benchmark authors wrote no authors*.json in {out}")
+            doc = json.loads(found[0].read_text())
             runs[model] = {"wall_s": time.perf_counter() - start,
                            "stage_timings_s": {n: st["timings_s"] for n, st in doc["studies"].items()}}
     total = sum(r["wall_s"] for r in runs.values())

@@ -354,3 +354,21 @@ def test_only_a_rows_independent_controller_may_act_for_some_rows():
     runtime.reset(4)
     with pytest.raises(ValueError, match="'reference' is not rows_independent"):
         runtime.act_batch(np.zeros((4, 1)), np.zeros((4, 1, 2)), np.ones((4, 1)), rows=np.array([0, 2]))
+
+
+def test_rows_independent_is_not_inherited_and_rows_are_checked_before_anything_changes():
+    from sparc.runtime import Runtime
+
+    class Subclass(ReferenceController):  # may keep state: must say rows_independent itself
+        pass
+
+    assert ReferenceController.rows_independent and not Subclass.rows_independent
+    runtime = Runtime(RoadVehicle1D(), ReferenceController())
+    runtime.reset(4)
+    for rows in (np.array([2, 0]), np.array([0, 0]), np.array([0, 4]), np.array([True, False, True, False])):
+        with pytest.raises(ValueError, match=r"rows must be increasing episode indices in \[0, 4\)"):
+            runtime.act_batch(np.zeros((4, 1)), np.zeros((4, 1, 2)), np.ones((4, 1)), rows=rows)
+    assert runtime._buffer.window is None  # refused before the history moved
+    action = runtime.act_batch(np.zeros((4, 1)), np.zeros((4, 1, 2)), np.full((4, 1), 2, np.float32),
+                               rows=np.array([1, 3]))
+    assert action.u.dtype == np.float32 and action.u.shape == (4, 1)

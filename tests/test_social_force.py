@@ -585,17 +585,20 @@ def test_paper_model_keeps_scratch_arrays_per_thread_and_pickles_without_them():
 
 
 @pytest.mark.parametrize("agents", [1, 2, 9])
-def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agents):
+@pytest.mark.parametrize("config", [SocialForceConfig(), SocialForceConfig(F_v0=-60.0, F_a0=-30.0)],
+                         ids=["paper", "negative_thresholds"])
+def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agents, config):
     """One step (one compiled pass after numpy's exp/arccos) against vehicle_force, destination_force,
     pedestrian_force, sparseness and motion_limits composed with the velocity update in numpy, on
-    states with coincident and overlapping pedestrians, pedestrians at rest and stopped vehicles."""
+    states with coincident and overlapping pedestrians, pedestrians at rest and stopped vehicles;
+    also with thresholds below 0, where the limits depend on ``|F_veh|`` everywhere."""
     p, v_car, y, v = _paper_states(np.random.default_rng(20 + agents), 400, agents)
     v[80:100] = 0.0                                  # pedestrians at rest
-    model, config = SocialForcePedestrian(), SocialForceConfig()
-    f_veh = vehicle_force(p, v_car, y, v)
+    model = SocialForcePedestrian(config)
+    f_veh = vehicle_force(p, v_car, y, v, config=config)
     norm = np.hypot(f_veh[..., 0], f_veh[..., 1])
-    f_des, f_ped = destination_force(y, v, norm), pedestrian_force(y, v)
-    v_lim, a_lim = motion_limits(sparseness(y, v), norm)
+    f_des, f_ped = destination_force(y, v, norm, config=config), pedestrian_force(y, v, config=config)
+    v_lim, a_lim = motion_limits(sparseness(y, v, config=config), norm, config=config)
 
     def scaled(x, limit):
         size = np.hypot(x[..., 0], x[..., 1])
@@ -606,5 +609,9 @@ def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agent
     got, state = model.step(p, v_car, y, v, np.random.default_rng(7))
     np.testing.assert_allclose(got, expected, rtol=1e-13, atol=1e-13)
     assert state is got
-    for name, g, e in zip(SocialForces._fields, model.forces(p, v_car, y, v), (f_veh, f_des, f_ped, v_lim, a_lim)):
+    forces = model.forces(p, v_car, y, v)
+    for name, g, e in zip(SocialForces._fields, forces, (f_veh, f_des, f_ped, v_lim, a_lim)):
         np.testing.assert_allclose(g, e, rtol=1e-13, atol=1e-13, err_msg=name)
+    # the limits of |F_veh| to the last bit: sqrt stands in for hypot only where they do not depend on it
+    np.testing.assert_array_equal(forces.speed_limit, v_lim)
+    np.testing.assert_array_equal(forces.acceleration_limit, a_lim)

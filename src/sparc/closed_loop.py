@@ -19,7 +19,8 @@ The update rule, the stopping tolerance and what is returned without convergence
   make the vehicle more cautious and the pedestrians' closed-loop scores smaller, so ``T``
   slopes downward and the plain iteration (``beta = 1``) overshoots; with a slope ``-s`` the
   damped map has slope ``1 - beta (1 + s)``, a contraction for ``s < 3`` (``beta = 1/2``), with
-  the same fixed point. ``"plain"`` is the undamped iteration.
+  the same fixed point. An infinite radius (too few scores for the level) is taken as is, not
+  damped. ``"plain"`` is the undamped iteration.
 * **Tolerance tied to the quantile's sampling spread**: stop when
   ``|T(R_i) - R_i| <= spread_i``, the half-width of the order statistics one binomial standard
   deviation ``sqrt(n alpha (1 - alpha))`` of ranks either side of the conformal rank (relative):

@@ -53,9 +53,15 @@ class Controller(ABC):
     event: str | None = None
     history: int = 1
     #: True if the action on any subset of the batch's rows is those rows of the action on the
-    #: whole batch (no state across episodes or steps): the simulator then stops computing it for
-    #: episodes whose results are final (:func:`sparc.simulation.simulate`).
+    #: whole batch (no state across episodes or steps, nothing read from ``obs.t`` per row): the
+    #: simulator then stops computing it for episodes whose results are final
+    #: (:func:`sparc.simulation.simulate`). A subclass is False unless its own body says True.
     rows_independent: bool = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "rows_independent" not in cls.__dict__:  # not inherited: a subclass may keep state
+            cls.rows_independent = False
 
     def reset(self, batch: int) -> None:
         """Start ``batch`` new episodes (called at the start of every shard); stateless by default."""

@@ -81,7 +81,7 @@ class EpisodeTally:
         self.covered, self.regions, self.infeasible, self.faults, self.active = (zeros() for _ in range(5))
         self.speed_sum, self.area_sum, self.live_steps = zeros(float), zeros(float), zeros()
         self.horizon_steps, self.horizon_covered, self.horizon_agent_covered = (zeros() for _ in range(3))
-        self._pending = []  # multi-step regions still waiting for positions: [region, step made, live]
+        self._pending = []  # multi-step regions still waiting for positions: [region, step made, live, rows]
         self._ring = None  # the last k positions, step t in slot t % k: (batch, N, k, 2)
 
     def open_windows(self) -> bool:

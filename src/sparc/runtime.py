@@ -85,6 +85,8 @@ class Runtime:
         """
         if self._buffer is None:
             raise IncorrectOrderError("Incorrect method order: call reset before act.")
+        if rows is not None:
+            rows = self._check_rows(rows, len(x))
         u_prev = u_ref if self._u_prev is None else self._u_prev
         window = self._buffer.push(joint_state(self.system.position(x), self.system.velocity(x, u_prev), y))
         if rows is None:
@@ -92,16 +94,23 @@ class Runtime:
             action = self.controller.act(obs)
             u = action.u
         else:
-            if not self.controller.rows_independent:
-                raise ValueError(f"controller {self.controller.name!r} is not rows_independent; it must act for "
-                                 "every episode of the batch (rows=None)")
             obs = Observation(self.t, x[rows], y[rows], window[rows], u_ref[rows])
             action = self.controller.act(obs)
-            u = u_ref.copy()
+            u = u_ref.astype(np.result_type(u_ref, action.u))
             u[rows] = action.u
         self._pending, self._u_prev = (obs, action, rows), u
         self.t += 1
         return action if rows is None else action._replace(u=u)
+
+    def _check_rows(self, rows, batch: int) -> np.ndarray:
+        if not self.controller.rows_independent:
+            raise ValueError(f"controller {self.controller.name!r} is not rows_independent; it must act for every "
+                             "episode of the batch (rows=None)")
+        rows = np.asarray(rows)
+        if (rows.ndim != 1 or rows.dtype.kind not in "iu" or (rows.size and (rows[0] < 0 or rows[-1] >= batch))
+                or np.any(np.diff(rows) <= 0)):
+            raise ValueError(f"rows must be increasing episode indices in [0, {batch}); got {rows!r}")
+        return rows
 
     def observe_batch(self, y_next: np.ndarray) -> None:
         """The agents' positions ``y_next: (batch, N, 2)`` after the last :meth:`act_batch`."""

@@ -703,8 +703,8 @@ class PathFilter:
             raise ValueError(f"lead_time must be {centre.shape[1]} positive times (one per box); got {lead_time!r}")
         lower, upper = float(self.system.u_min[0]), float(self.system.u_max[0])
         half = np.broadcast_to(region.half_width, centre.shape)
-        # an infinite half-width is a region (the whole line or plane), not a fault; a NaN one is
         fault = ~(np.isfinite(x).all(axis=1) & np.isfinite(u_ref[:, 0]))  # the kernel adds non-finite centres
+        # an infinite half-width is a region (the whole line or plane), not a fault; a NaN one is
         nan_half = np.isnan(region.half_width)
         if nan_half.any():
             fault |= np.broadcast_to(nan_half, centre.shape).any(axis=(1, 2))

@@ -140,8 +140,9 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     return tally.summary(), None if rec is None else rec.trajectories
 
 
-#: The fewest episodes a controller is given once some are dropped (BLAS gives float32 products
-#: of a handful of rows that differ in the last bit from the same rows of a larger batch).
+#: The fewest episodes a controller is given once some are dropped: BLAS gives float32 products of
+#: a handful of rows (1, 2, 7 here) that differ in the last bit from those rows in a larger batch,
+#: none from 16 rows on (torch 2.13 CPU, this machine; the identity tests check it where they run).
 MIN_ROWS = 64
 
 
@@ -153,11 +154,9 @@ def _rows_to_act(t: int, first_dead: np.ndarray, window: int, record: int) -> np
     needed = t < first_dead + window - 1
     needed[:record] = True
     count = int(needed.sum())
-    if count == len(needed):
-        return None
     if count < MIN_ROWS:
         needed[np.flatnonzero(~needed)[:MIN_ROWS - count]] = True
-    return np.flatnonzero(needed)
+    return None if needed.all() else np.flatnonzero(needed)
 
 
 class _Recorder:

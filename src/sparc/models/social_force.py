@@ -490,7 +490,7 @@ def _step_kernel(y, v, c, e, n, anisotropy, pairs, noise, sigma_x, sigma_y, f_ve
     does not matter, and ``sqrt`` serves for ``hypot``."""
     _pair_forces_kernel(pairs[0], pairs[1], c, *pairs[2:])
     pair_force, s = pairs[-2], pairs[-1]
-    flat = _UNDER * min(c.F_1, c.F_v0, c.F_a0) ** 2
+    flat = _UNDER * max(min(c.F_1, c.F_v0, c.F_a0), 0.0) ** 2  # a negative threshold: no shortcut
     for b in range(y.shape[0]):
         for i in range(y.shape[1]):
             fx, fy = _vehicle_term(e, n, anisotropy, b, i, c)
