@@ -69,3 +69,19 @@ def test_training_input_errors():
         train_mlp(x, np.zeros((4, 1, 2)))
     with pytest.raises(ValueError, match="TrainConfig.epochs must be an integer >= 1; got 0"):
         TrainConfig(epochs=0)
+
+
+def test_training_tensors_are_standardised_block_by_block_with_the_same_bits():
+    """``_scaled`` avoids float64 temporaries of the whole array; the float32 values are those of
+    the one-shot expression, overflow to inf included."""
+    from sparc.mlp import _scaled
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(1000, 7)) * rng.choice([1e-30, 1.0, 1e30, 3e38], size=(1000, 7))
+    a[500, 2] = np.inf  # outside the rows the scaling comes from
+    mean, std = a[:100].mean(axis=0), np.abs(a[:100]).std(axis=0) + 1.0
+    with np.errstate(invalid="ignore", over="ignore"):
+        expected = torch.as_tensor((a - mean) / std, dtype=torch.float32).numpy()
+        got = _scaled(a, mean, std, rows=64)
+    assert got.dtype == torch.float32
+    np.testing.assert_array_equal(got.numpy(), expected)

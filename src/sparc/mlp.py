@@ -126,6 +126,15 @@ def _standardise(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return mean, np.where(std > 1e-8 * np.maximum(1.0, np.abs(mean)), std, 1.0)
 
 
+def _scaled(a: np.ndarray, mean: np.ndarray, std: np.ndarray, rows: int = 1 << 16) -> torch.Tensor:
+    """``float32((a - mean) / std)`` for ``a: (S, D)``, a block of ``rows`` at a time: no float64
+    temporaries of the whole array (each a few GB for the authors' nine pedestrians)."""
+    out = np.empty(a.shape, np.float32)
+    for i in range(0, len(a), rows):
+        out[i:i + rows] = (a[i:i + rows] - mean) / std
+    return torch.from_numpy(out)
+
+
 def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = TrainConfig(), *,
               val_inputs: np.ndarray | None = None, val_targets: np.ndarray | None = None,
               progress: bool = False) -> tuple[MLPPredictor, TrainResult]:
@@ -143,12 +152,11 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
     t_mean, t_std = _standardise(t)
     model = MLPPredictor(history=history, features=features, agents=targets.shape[1], hidden=config.hidden,
                          input_mean=x_mean, input_std=x_std, target_mean=t_mean, target_std=t_std)
-    xt = torch.as_tensor((x - x_mean) / x_std, dtype=torch.float32)
-    tt = torch.as_tensor((t - t_mean) / t_std, dtype=torch.float32)
+    xt, tt = _scaled(x, x_mean, x_std), _scaled(t, t_mean, t_std)
     has_val = val_inputs is not None and val_targets is not None
     if has_val:
-        xv = torch.as_tensor((val_inputs.reshape(len(val_inputs), -1) - x_mean) / x_std, dtype=torch.float32)
-        tv = torch.as_tensor((val_targets.reshape(len(val_targets), -1) - t_mean) / t_std, dtype=torch.float32)
+        xv = _scaled(val_inputs.reshape(len(val_inputs), -1), x_mean, x_std)
+        tv = _scaled(val_targets.reshape(len(val_targets), -1), t_mean, t_std)
 
     with torch.random.fork_rng():
         torch.manual_seed(config.seed)
