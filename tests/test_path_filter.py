@@ -230,14 +230,19 @@ def test_compiled_path_filter_is_identical_to_the_numpy_implementation(agents):
 def test_path_filter_verifies_its_answer():
     """An answer whose path comes closer than d_safe is never reported feasible: it gets the fallback.
     The kernel checks each row's clearance h against -1e-9 (1 + d_safe + max |centre|), here 7e-9."""
-    from sparc.safety import _checked
+    from sparc.safety import _changed, _checked
 
-    centre, args = np.full((1, 2), 5.0), (1.0, 10.0, 0.0, 15.0, 0.0)  # d_safe, u_ref, bounds, fallback
-    assert _checked(10.0, True, np.array([-0.5]), centre, *args) == (0.0, False, True)  # 0.5 m inside the margin
-    assert _checked(10.0, True, np.array([3.0, -6.9e-9]), centre, *args) == (10.0, True, False)  # rounding
-    assert _checked(10.0, True, np.array([3.0, -7.1e-9]), centre, *args) == (0.0, False, True)
-    assert _checked(10.0, True, np.array([np.nan]), centre, *args) == (0.0, False, True)
-    assert _checked(12.0, True, np.array([0.0]), centre, *args) == (12.0, True, True)  # feasible, changed u_ref
+    centre = np.full((1, 2), 5.0)
+
+    def checked(u, h):  # d_safe 1, fallback 0; active as PathFilter flags it (u_ref 10, bounds [0, 15])
+        u, feasible = _checked(u, True, h, centre, 1.0, 0.0)
+        return u, feasible, bool(not feasible or _changed(np.array([u]), np.array([10.0]), 0.0, 15.0)[0])
+
+    assert checked(10.0, np.array([-0.5])) == (0.0, False, True)  # 0.5 m inside the margin
+    assert checked(10.0, np.array([3.0, -6.9e-9])) == (10.0, True, False)  # rounding
+    assert checked(10.0, np.array([3.0, -7.1e-9])) == (0.0, False, True)
+    assert checked(10.0, np.array([np.nan])) == (0.0, False, True)
+    assert checked(12.0, np.array([0.0])) == (12.0, True, True)  # feasible, changed u_ref
 
 
 def _skipped_and_harmless(r, w, half, d, lower, upper):

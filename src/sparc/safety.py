@@ -569,13 +569,12 @@ def _beyond(point, centre, half):
 
 
 @numba.njit(cache=True, nogil=True)
-def _checked(u, feasible, h, centre, d_safe, u_ref, lower, upper, fallback):
-    """One row's answer after its check: ``(u, feasible, active)``.
+def _checked(u, feasible, h, centre, d_safe, fallback):
+    """One row's answer after its check: ``(u, feasible)``.
 
     Feasible only where every clearance ``h: (K,)`` is ``>= -tol (1 + d_safe + max |centre|)``
     (``centre: (K, 2)``, ``tol`` = :data:`FEASIBILITY_TOLERANCE`: rounding passes, a path closer
-    than ``d_safe`` does not), else the ``fallback``; active where not feasible or where ``u``
-    differs from ``clip(u_ref)`` beyond rounding (:func:`_changed`).
+    than ``d_safe`` does not), else the ``fallback``.
     """
     clear = True
     for j in range(h.size):
@@ -589,14 +588,13 @@ def _checked(u, feasible, h, centre, d_safe, u_ref, lower, upper, fallback):
             clear = clear and h[j] >= -FEASIBILITY_TOLERANCE * (1.0 + d_safe + top)
     if feasible and not clear:
         u = fallback
-    feasible = feasible and clear
-    return u, feasible, not feasible or abs(u - min(max(u_ref, lower), upper)) > FEASIBILITY_TOLERANCE * (1.0 + abs(u))
+    return u, feasible and clear
 
 
 @numba.njit(cache=True, nogil=True)
 def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fallback, bisections, fault, u, feasible,
-                 active, h_out):
-    """The path filter on every row, into ``u, feasible, active: (batch,)`` and the clearance
+                 h_out):
+    """The path filter on every row, into ``u, feasible: (batch,)`` and the clearance
     ``h_out: (batch, K)``, the distance from the point met to each box minus ``d_safe`` (see
     :class:`PathFilter`), each answer checked (:func:`_checked`).
 
@@ -628,7 +626,7 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
                 r[n, 0], r[n, 1], w[n, 0], w[n, 1], h[n, 0], h[n, 1] = rx, ry, wx, wy, hx, hy
                 n += 1
         if bad:
-            fault[b], u[b], feasible[b], active[b] = True, fallback[b], False, True
+            fault[b], u[b], feasible[b] = True, fallback[b], False
             h_out[b] = np.nan
             continue
         ub, ok = _path_rows(r, w, h, n, d_safe, u_ref[b], lower, upper, lo, hi)
@@ -653,8 +651,7 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
             dy = _beyond(p[b, 1] + tau[j] * v0[b, 1] + ub * (tau[j] * v1[b, 1]), centre[b, j, 1], half[b, j, 1])
             # math.hypot(x, 0) is |x| exactly, and hypot(0, y) = |y| (NaN and infinities alike)
             h_out[b, j] = (abs(dy) if dx == 0 else abs(dx) if dy == 0 else math.hypot(dx, dy)) - d_safe
-        u[b], feasible[b], active[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, u_ref[b], lower, upper,
-                                                fallback[b])
+        u[b], feasible[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, fallback[b])
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -712,9 +709,9 @@ class PathFilter:
         v0 = self.system.velocity(sound, np.zeros((len(x), 1)))
         v1 = self.system.velocity(sound, np.ones((len(x), 1))) - v0
         fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))[:, 0]
-        u, h = np.empty(len(x)), np.empty(centre.shape[:2])
-        feasible, active = np.empty(len(x), bool), np.empty(len(x), bool)
-        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe),
-                     np.where(fault, 0.0, u_ref[:, 0]), lower, upper, fallback, self.bisections, fault, u, feasible,
-                     active, h)
-        return FilterResult(u=u[:, None], h=h, active=active, feasible=feasible, fault=fault)
+        u, h, feasible = np.empty(len(x)), np.empty(centre.shape[:2]), np.empty(len(x), bool)
+        ur = np.where(fault, 0.0, u_ref[:, 0])
+        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe), ur, lower,
+                     upper, fallback, self.bisections, fault, u, feasible, h)
+        return FilterResult(u=u[:, None], h=h, active=~feasible | _changed(u, ur, lower, upper), feasible=feasible,
+                            fault=fault)
