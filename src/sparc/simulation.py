@@ -108,8 +108,7 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     tally = EpisodeTally(batch, y.shape[1], scenario.stopped_speed)
     rec = _Recorder(record, scenario.steps, y.shape[1], system.input_dim) if record else None
     p, v = system.position(x), system.velocity(x, u_prev)
-    done = scenario.finished(x, y)
-    first_dead = np.where(done, 0, scenario.steps)  # the first step each episode is not live
+    first_dead = np.where(scenario.finished(x, y), 0, scenario.steps)  # the first step each episode is not live
     rows, window = None, 1
     for t in range(scenario.steps):
         action = runtime.act_batch(x, y, scenario.reference_control(t, x, reference), rows=rows)
@@ -119,21 +118,19 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
         runtime.observe_batch(y_next)
         x_next = system.step(x, action.u, dt)
         p_next = system.position(x_next)
-        tally.step(t, ~done, v_now, scenario.collided(p, p_next, y, y_next), y_next, action, rows)
+        tally.step(t, t < first_dead, v_now, scenario.collided(p, p_next, y, y_next), y_next, action, rows)
         if rec is not None:
             rec.step(t, p, v, y, action)
         x, y = x_next, y_next
         p, v = p_next, system.velocity(x, action.u)
-        finished = scenario.finished(x, y) & ~done
-        first_dead[finished] = t + 1
-        done |= finished
+        first_dead[scenario.finished(x, y) & (first_dead > t + 1)] = t + 1
         if controller.rows_independent:
             if action.horizon_region is not None:
                 window = action.horizon_region.centre.shape[2]
             rows = _rows_to_act(t + 1, first_dead, window, record)
         if progress is not None:
             progress.update(batch)
-        if done.all() and not tally.open_windows():
+        if np.all(first_dead <= t + 1) and not tally.open_windows():
             break  # nothing more can count (no live step's k-step window is open): later steps are the final state, held
     if rec is not None:
         rec.hold(t + 1, p, v, y, action.u, tally.live_steps)
