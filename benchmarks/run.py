@@ -271,6 +271,7 @@ def bench_throughput(cfg: BenchConfig, setup: Setup, pool) -> list[dict]:
     ratios = [a / b for a, b in zip(loop, forward)]
     peak = _matmul_peak(pool, cfg)
     flops = _forward_flops(setup.predictor)
+    share = _median(forward) * flops / peak
     torch.set_num_threads(1)
     serial = []
     for _ in range(cfg.repeats):
@@ -290,8 +291,7 @@ def bench_throughput(cfg: BenchConfig, setup: Setup, pool) -> list[dict]:
         figure("mlp_forward_throughput", _median(forward), "episode-steps/s", best=max(forward),
                note="predictor.predict on float32 windows (shard, 5, 6), `steps` passes per shard, same pool",
                episodes=cfg.episodes, **pool_ctx, runs=forward),
-        figure("mlp_forward_peak_share", _median(forward) * flops / peak, "of float32 matmul peak",
-               target="value >= 0.4", met=bool(_median(forward) * flops / peak >= 0.4),
+        figure("mlp_forward_peak_share", share, "of float32 matmul peak", target="value >= 0.4", met=bool(share >= 0.4),
                flops_per_forward=flops, forward_flops_per_s=_median(forward) * flops, matmul_peak_flops_per_s=peak,
                method=f"peak: products of two ({cfg.matmul_size}, {cfg.matmul_size}) float32 matrices, one per "
                       "worker at once, summed; forward: 2 x multiply-adds of the three layers per episode-step",
