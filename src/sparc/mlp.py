@@ -170,9 +170,13 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
     start = time.perf_counter()
     from tqdm.auto import trange
 
+    xs, ts = torch.empty_like(xt), torch.empty_like(tt)  # the shuffled copies, reused by every epoch
     for _ in trange(config.epochs, desc="train", disable=not progress, leave=False):
         order = torch.randperm(samples, generator=generator)
-        xs, ts = xt[order], tt[order]  # one gather per epoch, then contiguous mini-batches
+        # one gather per epoch into the same memory (a fresh GB-sized copy each epoch costs its page
+        # faults, three quarters of the gather's time), then contiguous mini-batches
+        torch.index_select(xt, 0, order, out=xs)
+        torch.index_select(tt, 0, order, out=ts)
         total = 0.0
         for i in range(0, samples, config.batch_size):
             xb, tb = xs[i:i + config.batch_size], ts[i:i + config.batch_size]
