@@ -16,9 +16,11 @@ Prints one JSON object per line per figure, ``{"name", "value", "unit", "compare
 * ``scaling``: closed-loop time for 1e3..1e6 episodes, its log-log exponent, peak memory.
 * ``social_force``: one step of the paper's and the released social-force pedestrians per
   pedestrian-step at N = 1, 3, 9 (5000 episodes), the paper's against its numpy code before the
-  compiled kernels (before / after ratio, identical results).
+  compiled kernels (before / after ratio, and the largest difference of a velocity relative to its
+  norm: that code takes norms with ``hypot``, the kernels with ``sqrt(x^2 + y^2)``).
 * ``path_filter``: the path filter per episode-step on 15-step regions at N = 1, 3, 9 (5000
-  episodes), against its numpy code (before / after ratio, identical results).
+  episodes), against its numpy code (before / after ratio, identical controls, the clearance within
+  ``h_max_ulp`` ulp).
 * ``latency``: one robot (batch 1): median and 95th percentile of one ``sparc.runtime.Runtime.act``
   with the one-step CBF and the path filter at N = 1, 3, 9, beside the SPARC authors' released
   controller on the same states where ``--authors-repo`` gives a checkout of their code.
@@ -634,8 +636,9 @@ def bench_social_force(cfg: BenchConfig) -> list[dict]:
             if old_model is not None:
                 before = _median(times[1]) / (n * agents) * 1e6
                 ratios = [b / a for a, b in zip(*times)]
-                ctx.update(before_us=before, ratios=ratios,
-                           identical=bool(np.array_equal(step(new_model), step(old_model))))
+                new_v, old_v = step(new_model), step(old_model)  # hypot there, sqrt(x^2 + y^2) here
+                ctx.update(before_us=before, ratios=ratios, max_relative_difference=float(
+                    np.max(np.linalg.norm(new_v - old_v, axis=-1) / np.maximum(np.linalg.norm(old_v, axis=-1), 1e-300))))
             target = dict(target="value <= 0.2 us per pedestrian-step at N = 9",
                           met=bool(value <= 0.2)) if agents == 9 else {}
             out.append(figure(f"social_force_step_{model}_n{agents}", value, "us/pedestrian-step",
@@ -674,7 +677,11 @@ def bench_path_filter(cfg: BenchConfig) -> list[dict]:
         if old is not None:
             old_filter = old.PathFilter(system=scenario.system, d_safe=scenario.d_safe)
             b = old_filter(x, u_ref, region, lead_k)
-            ctx["identical"] = all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True) for f in a._fields)
+            # the answer to the last bit; the clearance h (sqrt for hypot) to a few ulp of the distance
+            ctx["identical"] = all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True)
+                                   for f in a._fields if f != "h")
+            distance = np.abs(b.h + scenario.d_safe)
+            ctx["h_max_ulp"] = float(np.nanmax(np.abs(a.h - b.h) / np.spacing(np.maximum(distance, scenario.d_safe))))
             calls.append(lambda: old_filter(x, u_ref, region, lead_k))
         times = _paired_times(calls, cfg.kernel_repeats)
         value = _median(times[0]) / n * 1e6

@@ -43,9 +43,11 @@ def test_quick_benchmarks_produce_every_figure(tmp_path):
             assert math.isfinite(fig["ratio"]), name
     assert by_name["closed_loop_throughput"]["workers"] == 2
     assert by_name["closed_loop_throughput"]["threads_per_worker"] == 1
-    # the compiled kernels give the numbers the numpy code before them gave (None: no git history to load it from)
-    kernels = [f"path_filter_step_n{n}" for n in (1, 3, 9)] + [f"social_force_step_paper_n{n}" for n in (1, 3, 9)]
-    assert all(by_name[name].get("identical") in (True, None) for name in kernels)
+    # the compiled kernels give the numbers the numpy code before them gave (absent: no git history to load it
+    # from): the path filter's answers to the last bit, the social-force steps to 1e-11 (sqrt for hypot)
+    assert all(by_name[f"path_filter_step_n{n}"].get("identical") in (True, None) for n in (1, 3, 9))
+    assert all(by_name[f"social_force_step_paper_n{n}"].get("max_relative_difference", 0.0) <= 1e-11
+               for n in (1, 3, 9))
 
 
 def test_unknown_group_is_rejected(tmp_path):

@@ -203,6 +203,18 @@ def test_compiled_intervals_and_closest_input_are_identical_to_the_numpy_impleme
         np.testing.assert_array_equal(ok, ok0)
 
 
+def _assert_same_answer(new, old, d_safe, what=""):
+    """Every output bit for bit as the numpy code's, but the clearance ``h``, whose norm is
+    ``sqrt(dx^2 + dy^2)`` for the numpy code's ``hypot``: within 3 ulp of the distance ``h + d_safe``."""
+    for name in new._fields:
+        if name != "h":
+            np.testing.assert_array_equal(getattr(new, name), getattr(old, name), err_msg=f"{what} {name}")
+    np.testing.assert_array_equal(np.isnan(new.h), np.isnan(old.h), err_msg=f"{what} NaN clearances")
+    distance = old.h + d_safe
+    ok = ~np.isnan(old.h)
+    assert np.all(np.abs(new.h - old.h)[ok] <= 3 * np.spacing(np.maximum(np.abs(distance[ok]), d_safe))), what
+
+
 @pytest.mark.parametrize("agents", [1, 3, 9])
 def test_compiled_path_filter_is_identical_to_the_numpy_implementation(agents):
     old = baseline("safety")
@@ -222,8 +234,7 @@ def test_compiled_path_filter_is_identical_to_the_numpy_implementation(agents):
                          (PathFilter(system=system, d_safe=4.0), BoxRegion(centre, 2.0 * half))):
         new_res = filt(x, u_ref, region, lead)
         old_res = old.PathFilter(system=system, d_safe=filt.d_safe, bisections=filt.bisections)(x, u_ref, region, lead)
-        for name in new_res._fields:
-            np.testing.assert_array_equal(getattr(new_res, name), getattr(old_res, name), err_msg=name)
+        _assert_same_answer(new_res, old_res, filt.d_safe)
         assert (~new_res.feasible & ~new_res.fault).sum() > 10            # the bisection ran
 
 
@@ -359,7 +370,7 @@ def test_compiled_path_filter_is_identical_to_the_numpy_implementation_on_hard_i
             new = PathFilter(system=system, d_safe=d, bisections=bisections)(x, u_ref, region, lead)
             with np.errstate(invalid="ignore"):  # the numpy code adds inf and -inf of a faulty row
                 ref = old.PathFilter(system=system, d_safe=d, bisections=bisections)(x, u_ref, region, lead)
-            for name in new._fields:
-                np.testing.assert_array_equal(getattr(new, name), getattr(ref, name), err_msg=f"{trial} {name}")
+            _assert_same_answer(new, ref, d, f"trial {trial}")
         seen += [(~new.feasible & ~new.fault).sum(), new.fault.sum(), new.active.sum()]
     assert np.all(seen > 300), seen
+

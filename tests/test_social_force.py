@@ -537,8 +537,26 @@ def _paper_states(rng, batch, agents):
     return p, v_car, y, v
 
 
+def _assert_close_vectors(got, expected, what, tol=1e-11):
+    """``|got - expected| <= tol |expected|`` for each vector of the last axis (each number for 1-d
+    arrays), infinities and NaN where they are."""
+    got, expected = np.atleast_1d(got), np.atleast_1d(expected)
+    finite = np.isfinite(expected)
+    np.testing.assert_array_equal(got[~finite], expected[~finite], err_msg=what)
+    size = np.where(finite, expected, 0.0)
+    diff = np.where(finite, got, 0.0) - size
+    if expected.ndim > 1 and expected.shape[-1] == 2:
+        diff, size = np.hypot(diff[..., 0], diff[..., 1]), np.hypot(size[..., 0], size[..., 1])
+    assert np.all(np.abs(diff) <= tol * np.abs(size)), (what, np.max(np.abs(diff) / np.maximum(np.abs(size), 1e-300)))
+
+
 @pytest.mark.parametrize("agents", [1, 3, 9])
-def test_compiled_paper_model_is_identical_to_the_numpy_implementation(agents):
+def test_compiled_paper_model_matches_the_numpy_implementation(agents):
+    """Every force, limit and step of the compiled model against the numpy code it replaced, which
+    takes every norm with ``hypot`` where the kernels take ``sqrt(x^2 + y^2)`` (3 ulp apart). Those
+    ulp grow to ~1e-12 of a vector on these states (pedestrians on and inside the contour, whose
+    normal is ill-conditioned there, coincident or at rest): 1e-11 is the tolerance; the
+    pedestrian-interaction force, which takes no such norm, is equal to the last bit."""
     from baseline import baseline
 
     old = baseline("social_force")
@@ -547,19 +565,20 @@ def test_compiled_paper_model_is_identical_to_the_numpy_implementation(agents):
     new_model, old_model = SocialForcePedestrian(), old.SocialForcePedestrian()
     for name, got, expected in zip(SocialForces._fields, new_model.forces(p, v_car, y, v),
                                    old_model.forces(p, v_car, y, v)):
-        np.testing.assert_array_equal(got, expected, err_msg=name)
+        _assert_close_vectors(got, expected, name)
     for _ in range(3):                               # chained steps, the same noise
         got, _ = new_model.step(p, v_car, y, v, np.random.default_rng(9))
         expected, _ = old_model.step(p, v_car, y, v, np.random.default_rng(9))
-        np.testing.assert_array_equal(got, expected)
-        y, v = y + 0.1 * got, got
+        _assert_close_vectors(got, expected, "step")
+        y, v = y + 0.1 * expected, expected
+    np.testing.assert_array_equal(pedestrian_force(y, v), old.pedestrian_force(y, v))
     for fn, args in ((contour_distance, (p, v_car, y)), (vehicle_force, (p, v_car, y, v)), (pedestrian_force, (y, v)),
                      (sparseness, (y, v)), (destination_force, (y, v, rng.uniform(0, 900, y.shape[:2]))),
                      (destination_weight, (rng.uniform(0, 900, (7, 3)),)),
                      (motion_limits, (np.r_[np.inf, rng.uniform(-1, 4, 50)], rng.uniform(0, 900, 51)))):
         got, expected = fn(*args), getattr(old, fn.__name__)(*args)
         for g, e in zip(*((o if isinstance(o, tuple) else (o,)) for o in (got, expected))):
-            np.testing.assert_array_equal(g, e, err_msg=fn.__name__)
+            _assert_close_vectors(g, e, fn.__name__)
 
 
 def test_paper_model_keeps_scratch_arrays_per_thread_and_pickles_without_them():
@@ -596,12 +615,13 @@ def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agent
     v[80:100] = 0.0                                  # pedestrians at rest
     model = SocialForcePedestrian(config)
     f_veh = vehicle_force(p, v_car, y, v, config=config)
-    norm = np.hypot(f_veh[..., 0], f_veh[..., 1])
+    length = lambda x: np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])  # noqa: E731 (the kernels' norm)
+    norm = length(f_veh)
     f_des, f_ped = destination_force(y, v, norm, config=config), pedestrian_force(y, v, config=config)
     v_lim, a_lim = motion_limits(sparseness(y, v, config=config), norm, config=config)
 
     def scaled(x, limit):
-        size = np.hypot(x[..., 0], x[..., 1])
+        size = length(x)
         return x * np.where(size > limit, limit / np.where(size > 0, size, 1.0), 1.0)[..., None]
 
     noise = np.random.default_rng(7).standard_normal(y.shape) * config.sigma
@@ -612,6 +632,6 @@ def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agent
     forces = model.forces(p, v_car, y, v)
     for name, g, e in zip(SocialForces._fields, forces, (f_veh, f_des, f_ped, v_lim, a_lim)):
         np.testing.assert_allclose(g, e, rtol=1e-13, atol=1e-13, err_msg=name)
-    # the limits of |F_veh| to the last bit: sqrt stands in for hypot only where they do not depend on it
+    # the limits of |F_veh| to the last bit: the same norm
     np.testing.assert_array_equal(forces.speed_limit, v_lim)
     np.testing.assert_array_equal(forces.acceleration_limit, a_lim)

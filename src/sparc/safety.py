@@ -20,6 +20,7 @@ from typing import Callable, NamedTuple
 import numba
 import numpy as np
 
+from sparc._numerics import norm2d
 from sparc._validation import check_choice, check_positive
 from sparc.conformal import BoxRegion
 from sparc.errors import ShapeError
@@ -649,8 +650,7 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
         for j in range(k):  # dist(q + u w, [centre - half, centre + half]), as BoxRegion.distance
             dx = _beyond(p[b, 0] + tau[j] * v0[b, 0] + ub * (tau[j] * v1[b, 0]), centre[b, j, 0], half[b, j, 0])
             dy = _beyond(p[b, 1] + tau[j] * v0[b, 1] + ub * (tau[j] * v1[b, 1]), centre[b, j, 1], half[b, j, 1])
-            # math.hypot(x, 0) is |x| exactly, and hypot(0, y) = |y| (NaN and infinities alike)
-            h_out[b, j] = (abs(dy) if dx == 0 else abs(dx) if dy == 0 else math.hypot(dx, dy)) - d_safe
+            h_out[b, j] = norm2d(dx, dy) - d_safe
         u[b], feasible[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, fallback[b])
 
 

@@ -55,9 +55,10 @@ SPARC's released code as its benchmark runs it (``walker_logic_SF``), difference
 Arrays: vehicle position and velocity ``(batch, 2)``, pedestrian positions and velocities
 ``(batch, N, 2)``; everything is vectorised over episodes and pedestrians. The arithmetic runs in
 numba-compiled loops, one pedestrian or pair at a time; ``exp`` and ``arccos`` of the paper's
-model run as numpy ufuncs between them, so that each result is the number numpy's vectorised
-evaluation of the same equations gives (numba's libm differs from numpy's SIMD versions in the
-last bit).
+model run as numpy ufuncs between them (numba's libm differs from numpy's SIMD versions in the
+last bit), and every norm is ``sqrt(x^2 + y^2)`` (:func:`sparc._numerics.norm2d`, within 3 ulp of
+``hypot`` at a fifth of its cost): a step is numpy's vectorised evaluation of the same equations
+with ``hypot`` to within a few ulp.
 """
 
 from __future__ import annotations
@@ -72,6 +73,7 @@ import numba
 import numpy as np
 
 from sparc._io import jsonable
+from sparc._numerics import norm2d
 from sparc._validation import as_array
 from sparc.agents import AgentModel
 from sparc.errors import ConfigError, ShapeError
@@ -237,7 +239,7 @@ def _parameters(c: SocialForceConfig) -> _PaperParameters:
 @numba.njit(cache=True, nogil=True)
 def _heading(vx, vy):
     """Unit heading ``(e_x, e_y)`` (``+x`` when stopped) and speed of one vehicle."""
-    speed = math.hypot(vx, vy)
+    speed = norm2d(vx, vy)
     if speed > 0:
         return vx / speed, vy / speed, speed
     return 1.0, 0.0, speed
@@ -246,17 +248,17 @@ def _heading(vx, vy):
 @numba.njit(cache=True, nogil=True)
 def _frame(vx, vy, c):
     """:func:`_heading` ``(e_x, e_y)`` of one vehicle, the length ``alpha_x |v_veh|`` of its contour's
-    triangle and the length ``hypot(length, h)`` of the triangle's slanted edges."""
+    triangle and the length ``|(length, h)|`` of the triangle's slanted edges."""
     ex, ey, speed = _heading(vx, vy)
     length = c.alpha_x * speed                    # triangle from (x_f, +-h) to its tip (x_f + length, 0)
-    return ex, ey, length, math.hypot(length, 0.5 * c.vehicle_width + c.l_e)
+    return ex, ey, length, norm2d(length, 0.5 * c.vehicle_width + c.l_e)
 
 
 @numba.njit(cache=True, nogil=True)
 def _contour(rx, ry, ex, ey, length, edge, c):
     """Signed distance and outward normal ``(d, n_x, n_y)`` of one pedestrian at ``r = y - p`` (see
     :func:`contour_distance`) from a vehicle heading ``e`` whose triangle is ``length`` long with
-    slanted edges ``edge = hypot(length, h)`` long."""
+    slanted edges ``edge = |(length, h)|`` long."""
     x, yl = rx * ex + ry * ey, ry * ex - rx * ey      # along the heading, to its left
     side = 1.0 if yl >= 0 else -1.0
     ay = abs(yl)                                      # mirrored: the contour is symmetric about its axis
@@ -270,7 +272,7 @@ def _contour(rx, ry, ex, ey, length, edge, c):
     qy = min(ay, h) if behind else (h * (1.0 - t) if front else h)
     inside = (x - x_f) * mx + (ay - h) * my < 0 if front else (not behind and ay < h)
     dx, dy = x - qx, ay - qy
-    dist = abs(dy) if dx == 0 else (abs(dx) if dy == 0 else math.hypot(dx, dy))   # hypot(x, 0) = |x| exactly
+    dist = norm2d(dx, dy)
     sign = -1.0 if inside else 1.0
     if dist > 0:
         nx, ny = sign * dx / dist, side * (sign * dy / dist)
@@ -299,11 +301,11 @@ def _vehicle_kernel(p, vv, y, v, c, exponent, n, anisotropy):
             d, n[b, i, 0], n[b, i, 1] = _contour(y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1], ex, ey, length, edge, c)
             exponent[b, i] = -c.b_veh * (d - c.radius)
             wx, wy = v[b, i, 0] - vv[b, 0], v[b, i, 1] - vv[b, 1]
-            w = math.hypot(wx, wy)
+            w = norm2d(wx, wy)
             if w == 0:                                # at rest relative to the vehicle: moving against its heading
                 wx, wy, w = -ex, -ey, 1.0
             gx, gy = p[b, 0] - y[b, i, 0], p[b, 1] - y[b, i, 1]
-            g = math.hypot(gx, gy)
+            g = norm2d(gx, gy)
             cos_phi = min(max((gx * wx + gy * wy) / (g * w), -1.0), 1.0) if g > 0 else 1.0
             anisotropy[b, i] = 1.0 if d - c.radius < 0 else c.lambda_veh + (1.0 - c.lambda_veh) * 0.5 * (1.0 + cos_phi)
 
@@ -465,15 +467,10 @@ def _destination_kernel(y, v, force_norm, c, out):
             out[b, i, 0], out[b, i, 1] = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm[b, i], c)
 
 
-_UNDER = 1.0 - 1e-12  # x^2 + y^2 < _UNDER L^2 in floating point: |(x, y)| < L, hypot's last bit or not
-
-
 @numba.njit(cache=True, nogil=True)
 def _scaled(x, y, limit):
     """``(x, y)`` scaled down to norm ``<= limit``."""
-    if x * x + y * y < _UNDER * (limit * limit):
-        return x, y
-    norm = math.hypot(x, y)
+    norm = norm2d(x, y)
     factor = limit / norm if norm > limit else 1.0
     return x * factor, y * factor
 
@@ -485,17 +482,13 @@ def _step_kernel(y, v, c, e, n, anisotropy, pairs, noise, sigma_x, sigma_y, f_ve
     arguments after ``c``), then per pedestrian ``F_veh`` (:func:`_vehicle_term`), ``F_des`` and
     ``(v_lim, a_lim)`` of ``|F_veh|``, and
     ``scale_{v_lim}(v + dt scale_{a_lim}((F_veh + F_des + F_ped) / m) + (sigma_x, sigma_y) noise)``
-    into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way. Below
-    ``min(F_1, F_v0, F_a0)`` neither ``beta`` nor the limits depend on ``|F_veh|``: there its rounding
-    does not matter, and ``sqrt`` serves for ``hypot``."""
+    into ``out``. Writes the forces and limits (``(batch, N, 2)``, ``(batch, N)``) on the way."""
     _pair_forces_kernel(pairs[0], pairs[1], c, *pairs[2:])
     pair_force, s = pairs[-2], pairs[-1]
-    flat = _UNDER * max(min(c.F_1, c.F_v0, c.F_a0), 0.0) ** 2  # a negative threshold: no shortcut
     for b in range(y.shape[0]):
         for i in range(y.shape[1]):
             fx, fy = _vehicle_term(e, n, anisotropy, b, i, c)
-            square = fx * fx + fy * fy
-            force_norm = math.sqrt(square) if square < flat else math.hypot(fx, fy)
+            force_norm = norm2d(fx, fy)
             gx, gy = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm, c)
             px, py = pair_force[i, 0, b], pair_force[i, 1, b]
             v_lim[b, i], a_lim[b, i] = _limits(s[i, b], force_norm, c)
@@ -847,12 +840,6 @@ _ReleasedParameters = namedtuple("_ReleasedParameters", [f.name for f in fields(
 
 
 @numba.njit(cache=True, nogil=True)
-def _norm(x, y):
-    """``sqrt(x^2 + y^2)`` (cheaper than ``hypot``, whose care for overflow these magnitudes never need)."""
-    return math.sqrt(x * x + y * y)
-
-
-@numba.njit(cache=True, nogil=True)
 def _closest_on_segment(px, py, x1, y1, x2, y2):
     """Closest point of the segment ``(x1, y1) -> (x2, y2)`` to ``(px, py)`` and its squared distance."""
     dx, dy = x2 - x1, y2 - y1
@@ -900,25 +887,25 @@ def _released_kernel(p, vv, y, v, c, f_veh, f_des, out):
                 cx, cy = min(max(x, x_r), x_f), min(max(lat, -h), h)
             fa = fl = 0.0
             if not frozen:
-                d = _norm(x - cx, lat - cy)
+                d = norm2d(x - cx, lat - cy)
                 if d > 0:
                     na, nl = (x - cx) / d, (lat - cy) / d
-                    w = _norm(wx, wl)
+                    w = norm2d(wx, wl)
                     cos_phi = min(max(-(na * wx + nl * wl) / w, -1.0), 1.0) if w > 0 else 1.0
                     magnitude = c.A_veh * math.exp(-c.b_veh * d) * (
                         c.lambda_veh + (1.0 - c.lambda_veh) * (1.0 + cos_phi) / 2.0)
                     fa, fl = c.force_along * magnitude * na, c.force_across * magnitude * nl
             fx, fy = fa * ex - fl * ey, fa * ey + fl * ex
-            gain = c.k_des if _norm(fx, fy) <= c.F_off else 0.0
+            gain = c.k_des if norm2d(fx, fy) <= c.F_off else 0.0
             dx, dy = c.goal_x - y[b, i, 0], c.goal_y - y[b, i, 1]
             gx = gain * (c.v_0 * dx / math.sqrt(dx * dx + sigma2) - v[b, i, 0])
             gy = gain * (c.v_0 * dy / math.sqrt(dy * dy + sigma2) - v[b, i, 1])
             ax, ay = (fx + gx) / c.mass, (fy + gy) / c.mass
-            a = _norm(ax, ay)
+            a = norm2d(ax, ay)
             if a > c.a_max:
                 ax, ay = ax * (c.a_max / a), ay * (c.a_max / a)
             nx, ny = v[b, i, 0] + c.dt * ax, v[b, i, 1] + c.dt * ay
-            s = _norm(nx, ny)
+            s = norm2d(nx, ny)
             if s > c.v_max:
                 nx, ny = nx * (c.v_max / s), ny * (c.v_max / s)
             f_veh[b, i, 0], f_veh[b, i, 1], f_des[b, i, 0], f_des[b, i, 1] = fx, fy, gx, gy
