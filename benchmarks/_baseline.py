@@ -17,7 +17,8 @@ import sys
 import types
 from pathlib import Path
 
-#: The last commit before the speed work: the code whose results must stay identical.
+#: The last commit before the speed work: the numpy code the compiled kernels are checked against
+#: (the path filter's answers to the last bit, the paper's social force to 1e-11, norms apart).
 BASELINE = "e2a0568"
 ROOT = Path(__file__).resolve().parents[1]
 

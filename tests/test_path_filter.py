@@ -216,7 +216,7 @@ def _assert_same_answer(new, old, d_safe, what=""):
 
 
 @pytest.mark.parametrize("agents", [1, 3, 9])
-def test_compiled_path_filter_is_identical_to_the_numpy_implementation(agents):
+def test_compiled_path_filter_matches_the_numpy_implementation(agents):
     old = baseline("safety")
     rng = np.random.default_rng(agents)
     batch, k = 4000 // (agents + 1), 15
@@ -334,10 +334,10 @@ def _diagonal_vehicle(angle: float) -> FunctionalSystem:
                             u_min=np.array([-2.0]), u_max=np.array([15.0]), state_dim=1)
 
 
-def test_compiled_path_filter_is_identical_to_the_numpy_implementation_on_hard_instances():
+def test_compiled_path_filter_matches_the_numpy_implementation_on_hard_instances():
     """Random lanes and diagonal paths, shared and per-box half-widths, infinite half-widths, boxes
     touching the grown box's side at the input bounds or the lane, zero margins, every kind of fault,
-    with and without the bisection: every output bit for bit as the numpy code's."""
+    with and without the bisection: every output bit for bit as the numpy code's, the clearance to 3 ulp."""
     old = baseline("safety")
     rng = np.random.default_rng(21)
     seen = np.zeros(3, int)  # infeasible, faulty, active rows
@@ -373,4 +373,3 @@ def test_compiled_path_filter_is_identical_to_the_numpy_implementation_on_hard_i
             _assert_same_answer(new, ref, d, f"trial {trial}")
         seen += [(~new.feasible & ~new.fault).sum(), new.fault.sum(), new.active.sum()]
     assert np.all(seen > 300), seen
-

@@ -332,7 +332,8 @@ def test_same_seed_same_velocities_and_the_same_amount_of_randomness():
 def test_to_dict_is_json_and_holds_every_parameter():
     d = SocialForcePedestrian().to_dict()
     assert d["model"] == "SocialForcePedestrian" and d["k_des"] == 545.3125 and d["sigma"] == [0.1, 0.5]
-    assert len(d) == 1 + len(SocialForceConfig.__dataclass_fields__)
+    assert d["revision"] == SocialForcePedestrian.revision == 2  # stored results of revision 1 miss the store
+    assert len(d) == 2 + len(SocialForceConfig.__dataclass_fields__)
     json.dumps(d)
 
 
@@ -538,14 +539,14 @@ def _paper_states(rng, batch, agents):
 
 
 def _assert_close_vectors(got, expected, what, tol=1e-11):
-    """``|got - expected| <= tol |expected|`` for each vector of the last axis (each number for 1-d
-    arrays), infinities and NaN where they are."""
+    """``|got - expected| <= tol |expected|`` for each vector of a ``(batch, N, 2)`` array (each number
+    otherwise), infinities and NaN where they are."""
     got, expected = np.atleast_1d(got), np.atleast_1d(expected)
     finite = np.isfinite(expected)
     np.testing.assert_array_equal(got[~finite], expected[~finite], err_msg=what)
     size = np.where(finite, expected, 0.0)
     diff = np.where(finite, got, 0.0) - size
-    if expected.ndim > 1 and expected.shape[-1] == 2:
+    if expected.ndim == 3 and expected.shape[-1] == 2:  # (batch, N, 2): vectors; (batch, N): numbers
         diff, size = np.hypot(diff[..., 0], diff[..., 1]), np.hypot(size[..., 0], size[..., 1])
     assert np.all(np.abs(diff) <= tol * np.abs(size)), (what, np.max(np.abs(diff) / np.maximum(np.abs(size), 1e-300)))
 
@@ -615,7 +616,7 @@ def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agent
     v[80:100] = 0.0                                  # pedestrians at rest
     model = SocialForcePedestrian(config)
     f_veh = vehicle_force(p, v_car, y, v, config=config)
-    length = lambda x: np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])  # noqa: E731 (the kernels' norm)
+    length = lambda x: np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])  # the kernels' norm
     norm = length(f_veh)
     f_des, f_ped = destination_force(y, v, norm, config=config), pedestrian_force(y, v, config=config)
     v_lim, a_lim = motion_limits(sparseness(y, v, config=config), norm, config=config)

@@ -1,4 +1,10 @@
-"""Compiled scalar arithmetic that several kernels share."""
+"""Compiled scalar arithmetic that several kernels share (float64 arguments).
+
+A kernel compiled with ``cache=True`` keeps its own copy of what it calls from here in numba's
+cache, which only an edit of the kernel's own file invalidates: after editing this file, clear
+``src/sparc/__pycache__`` (or touch ``safety.py`` and ``models/social_force.py``), or the kernels
+keep running the old code.
+"""
 
 from __future__ import annotations
 

@@ -221,8 +221,8 @@ def _check_agents(y, velocity, batch: int | None, name: str = "velocity"):
 
 # ---------------------------------------------------------------------------------------------
 # Compiled kernels. Arithmetic runs in numba, one pedestrian (or pair) at a time, in the order the
-# equations below state it; exp and arccos run as numpy ufuncs between the kernels, so that every
-# result is the same number as numpy's vectorised evaluation of the same equations. A step is
+# equations below state it; exp and arccos run as numpy ufuncs between the kernels (numpy's SIMD
+# versions, not libm's) and norms as sqrt(x^2 + y^2) (sparc._numerics.norm2d). A step is
 # two passes over each episode: the geometry (:func:`_vehicle_kernel`, :func:`_pair_cosines_kernel`),
 # numpy's exp and arccos of it, then every force, limit and the velocity (:func:`_step_kernel`).
 
@@ -732,6 +732,10 @@ class SocialForcePedestrian(AgentModel):
     (1, 2, 2)
     """
 
+    #: The arithmetic's revision, in :meth:`to_dict`: data, fits and shards stored by an earlier one
+    #: miss the store (2: norms as ``sqrt(x^2 + y^2)`` where 1 took ``hypot``, last bits apart).
+    revision = 2
+
     def __init__(self, config: SocialForceConfig | None = None):
         if config is not None and not isinstance(config, SocialForceConfig):
             raise ConfigError(f"config must be a SocialForceConfig; got {type(config).__name__}")
@@ -790,7 +794,7 @@ class SocialForcePedestrian(AgentModel):
         return velocity, velocity
 
     def to_dict(self) -> dict:
-        return jsonable({"model": type(self).__name__, **asdict(self.config)})
+        return jsonable({"model": type(self).__name__, "revision": self.revision, **asdict(self.config)})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -955,6 +959,7 @@ class ReleasedSocialForcePedestrian(AgentModel):
     """
 
     sees_control = True  # their evaluation steps the pedestrians after setting the new speed
+    revision = 1  # as SocialForcePedestrian.revision: its numbers have not changed
 
     def __init__(self, config: ReleasedSocialForceConfig | None = None):
         if config is not None and not isinstance(config, ReleasedSocialForceConfig):
