@@ -397,9 +397,12 @@ def bench_training(cfg: BenchConfig) -> list[dict]:
     """Paper-scale training at batch 4096 and 1024 with ``train_threads`` PyTorch threads, and the
     rate with ``threads_compare`` threads measured over ``compare_epochs`` epochs (the per-epoch
     cost is constant, so the 50-epoch time is extrapolated; a full run with 2 threads on a
-    loaded machine can take many times longer)."""
+    loaded machine can take many times longer). Each figure's ``matmul_floor_s`` is the time its
+    matrix products alone would take at the float32 matmul peak of the same threads, measured
+    beside it, and ``matmul_share`` that floor over the training time."""
     import torch
 
+    from _pool import matmul_rate
     from sparc.mlp import TrainConfig, train_mlp
     from sparc.models.scenarios import CrosswalkScenario
     from sparc.pipeline import FitConfig, collect_splits, training_samples
@@ -419,13 +422,19 @@ def bench_training(cfg: BenchConfig) -> list[dict]:
             torch.set_num_threads(threads)
             config = TrainConfig(epochs=epochs, batch_size=batch, hidden=(64, 64), seed=0)
             start = time.perf_counter()
-            _, result = train_mlp(x, y, config, val_inputs=xv, val_targets=yv)
+            model, result = train_mlp(x, y, config, val_inputs=xv, val_targets=yv)
             wall = time.perf_counter() - start
             per_s = result.samples * epochs / result.seconds
             seconds = result.samples * cfg.epochs / per_s  # = result.seconds unless extrapolated
+            # a sample's products (forward; backward to the weights, and to the inputs of all but the
+            # first layer) at this many threads' matmul peak
+            first_layer = 2 * model.history * model.features * model.hidden[0]
+            peak = matmul_rate(cfg.matmul_size, cfg.matmul_repeats)
+            gemm_s = (3 * _forward_flops(model) - first_layer) * result.samples * cfg.epochs / peak
             ctx = dict(samples=result.samples, epochs=cfg.epochs, epochs_measured=epochs, batch_size=batch,
                        threads=torch.get_num_threads(), samples_per_s=per_s, wall_with_standardisation_s=wall,
-                       final_train_loss=result.train_loss[-1], val_samples=len(xv))
+                       final_train_loss=result.train_loss[-1], val_samples=len(xv), matmul_peak_flops=peak,
+                       matmul_floor_s=gemm_s, matmul_share=gemm_s / seconds)
             if epochs == cfg.epochs:
                 ctx["final_val_loss"] = result.val_loss[-1]
             if base is None:

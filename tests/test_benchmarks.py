@@ -46,6 +46,7 @@ def test_quick_benchmarks_produce_every_figure(tmp_path):
     # the compiled kernels give the numbers the numpy code before them gave (absent: no git history to load it
     # from): the path filter's answers to the last bit, the social-force steps to 1e-11 (sqrt for hypot)
     assert all(by_name[f"path_filter_step_n{n}"].get("identical") in (True, None) for n in (1, 3, 9))
+    assert all(by_name[f"path_filter_step_n{n}"].get("h_max_ulp", 0.0) <= 3 for n in (1, 3, 9))
     assert all(by_name[f"social_force_step_paper_n{n}"].get("max_relative_difference", 0.0) <= 1e-11
                for n in (1, 3, 9))
 
@@ -55,3 +56,23 @@ def test_unknown_group_is_rejected(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "unknown group(s) ['nope'] in --only; choose from throughput" in proc.stderr
+
+
+def test_authors_reproduced_reads_the_readme_table_and_tests_each_cell(tmp_path):
+    """The checker of a rerun against the README: its parse of the README's authors' table, a run
+    equal to it (z = 0 everywhere), and one whose rate moved by sampling-size amounts or by far."""
+    sys.path.insert(0, str(RUN.parent))
+    import authors_reproduced as check
+
+    readme = check.readme_table((RUN.parents[1] / "README.md").read_text())
+    assert {n for _, n in readme} == {1, 3, 5, 7, 9} and {m for m, _ in readme} == {"paper", "released"}
+    assert all(set(row) == set(check.COLUMNS) for row in readme.values())
+    assert check.z_statistic(2.70, 2_700, 100_000, 100_000) == 0.0           # equal to two decimals
+    assert check.z_statistic(2.70, 2_704, 100_000, 100_000) == 0.0           # 2.704 % rounds to 2.70
+    near, far = check.z_statistic(2.70, 2_760, 100_000, 100_000), check.z_statistic(2.70, 3_500, 100_000, 100_000)
+    assert 0.5 < near < 1.0 and far > 10                                     # 2.76 %: within sampling error
+    study = {"controllers": [{"name": name, "score": score, "alpha": alpha, "collisions": 10, "episodes": 1000}
+                             for name, score, alpha in check.COLUMNS.values()]}
+    (tmp_path / "authors.json").write_text(json.dumps({"studies": {"3": study}}))
+    run = check.run_table(tmp_path)
+    assert list(run) == [("paper", 3)] and all(v == (10, 1000) for v in run[("paper", 3)].values())
