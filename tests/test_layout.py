@@ -1,5 +1,5 @@
 """The package's shape: the core never imports the paper's models or the studies, no module uses
-another's private names (the shared ``_io`` and ``_validation`` excepted), and PyTorch is
+another's private names (the shared ``_io``, ``_validation`` and ``_numerics`` excepted), and PyTorch is
 imported only where the MLP is."""
 
 import ast
@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).parents[1] / "src" / "sparc"
-SHARED_PRIVATE = {"sparc._io", "sparc._validation"}
+SHARED_PRIVATE = {"sparc._io", "sparc._validation", "sparc._numerics"}
 TORCH_MODULES = {"sparc.mlp", "sparc.coupled"}  # the networks
 TRAINS = {"sparc.pipeline"}  # fits an MLP, so it loads PyTorch through sparc.mlp
 ENTRY_POINTS = {"sparc.cli"}  # the command line dispatches to the studies
