@@ -29,7 +29,7 @@ COLUMNS = {"Random": ("reference", None, None), "SPARC path 0.15": ("sparc_path"
 def readme_table(text: str) -> dict:
     """``{(model, N): {column: percent}}`` from the README's authors' table (ours, the first number
     of each cell)."""
-    lines = [line for line in text.splitlines() if line.startswith("| paper |") or line.startswith("| released |")]
+    lines = [line for line in text.splitlines() if line.startswith(("| paper |", "| released |"))]
     header = next(line for line in text.splitlines() if line.startswith("| model | N |"))
     names = [c.strip() for c in header.strip("|").split("|")]
     out = {}
