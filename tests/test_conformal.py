@@ -147,3 +147,29 @@ def test_infinite_region_covers_the_plane():
     assert region.contains(np.array([[[1e9, -1e9]], [[0.0, 0.0]]])).all()
     d, g = region.distance(np.array([[5.0, 5.0], [0.0, 1.0]]))
     assert np.all(d == 0) and np.all(g == 0)
+
+
+def _bits(a):
+    return np.asarray(a, dtype=float).view(np.uint64)
+
+
+def test_box_distance_is_numpys_to_the_last_bit():
+    """The compiled BoxRegion.distance against numpy's formula, per batch and per box points: inside,
+    on the edge, 1 ulp off it, on the axes through the box (where hypot is skipped), infinite and
+    empty boxes, NaN."""
+    rng = np.random.default_rng(44)
+    centre = rng.choice([-1.0, 0.0, 2.5], (4000, 3, 2)) + rng.normal(size=(4000, 3, 2)) * (rng.random((4000, 3, 1)) < .5)
+    half = rng.choice([0.0, 0.5, 1.0, np.inf], (4000, 3, 2))
+    region = BoxRegion(centre, half)
+    for p in (rng.normal(scale=3, size=(4000, 2)), rng.choice([-1.5, -1.0, 0.0, 1.0, 3.5, np.nan], (4000, 3, 2)),
+              np.nextafter(region.upper, np.inf)):
+        d, grad = region.distance(p)
+        q = p[:, None, :] if p.ndim == 2 else p
+        with np.errstate(invalid="ignore"):
+            diff = q - np.clip(q, region.lower, region.upper)
+        want_d = np.hypot(diff[..., 0], diff[..., 1])
+        want_grad = diff / np.where(want_d > 0, want_d, 1.0)[..., None]
+        for a, b in ((d, want_d), (grad, want_grad)):
+            np.testing.assert_array_equal(_bits(np.where(np.isnan(a), np.nan, a)), _bits(np.where(np.isnan(b), np.nan, b)))
+    with pytest.raises(ShapeError, match=r"p must be \(batch, 2\) or \(batch, N, 2\) for boxes of centre"):
+        region.distance(np.zeros((4000, 2, 2)))

@@ -7,8 +7,9 @@ import pytest
 from oracle import clarabel_qp
 from sparc.conformal import BoxRegion
 from sparc.errors import ShapeError
-from sparc.models.vehicles import RoadVehicle1D
+from sparc.models.vehicles import DoubleIntegrator2D, RoadVehicle1D
 from sparc.safety import PathFilter, SafetyFilter, region_barrier, solve_cbf_qp, solve_qp_daqp
+from sparc.systems import ControlAffineSystem
 
 
 def _random_instances(rng, batch, m):
@@ -366,3 +367,131 @@ def test_compiled_one_input_solver_is_identical_to_numpy(k):
         for name in new._fields:
             np.testing.assert_array_equal(_bits(getattr(new, name)), _bits(getattr(ref, name)), err_msg=name)
         assert min(new.feasible.sum(), (~new.feasible).sum(), (new.active & new.feasible).sum()) > 1000
+
+
+class _Unicycle(ControlAffineSystem):
+    """A numpy unicycle ``x = (p_x, p_y, heading)``, ``u = (speed, turn rate)``, position a
+    lever 0.1 ahead, a drift: three states, two inputs, a state-dependent ``g`` and jacobian."""
+
+    state_dim, u_min, u_max = 3, np.array([0.0, -1.0]), np.array([1.0, 1.0])
+
+    def g(self, x):
+        c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
+        return np.stack([c, np.zeros_like(c), s, np.zeros_like(c), np.zeros_like(c), np.ones_like(c)], -1).reshape(-1, 3, 2)
+
+    def f(self, x):
+        return 0.3 * np.tanh(x)  # a drift, so that Lf h is not zero
+
+    def position(self, x):
+        return np.stack([x[:, 0] + 0.1 * np.sin(x[:, 2]), x[:, 1]], -1)
+
+    def position_jacobian(self, x):
+        jac = np.zeros((len(x), 2, 3))
+        jac[:, 0, 0], jac[:, 0, 2], jac[:, 1, 1] = 1.0, 0.1 * np.cos(x[:, 2]), 1.0
+        return jac
+
+
+def _filter_problem(rng, system, agents, batch=3000):
+    """States, references and boxes with the hard cases in: points inside, on and next to a box,
+    empty and infinite boxes, NaN and infinite states, references and centres, huge states."""
+    n, m = system.state_dim, system.input_dim
+    x = rng.uniform(-5, 5, (batch, n)) * rng.choice([1.0, 1e-3, 1e3], (batch, 1))
+    u_ref = rng.uniform(-3, 15, (batch, m))
+    centre = rng.uniform(-8, 8, (batch, agents, 2))
+    half = rng.uniform(0, 2, (batch, agents, 2)) * (rng.random((batch, agents, 1)) > 0.1)
+    p = system.position(np.where(np.isfinite(x), x, 0.0))
+    on_edge = rng.random(batch) < 0.1  # the point exactly on a box's edge, or 1 ulp outside
+    centre[on_edge, 0, 0] = p[on_edge, 0] + half[on_edge, 0, 0]
+    centre[on_edge, 0, 1] = np.nextafter(p[on_edge, 1] - half[on_edge, 0, 1], np.inf)
+    x[rng.random(batch) < 0.01, 0] = np.nan
+    x[rng.random(batch) < 0.01, -1] = 1e307
+    u_ref[rng.random(batch) < 0.01, 0] = np.inf
+    centre[rng.random(batch) < 0.01, 0, 1] = np.nan
+    half[rng.random(batch) < 0.01, 0, 0] = np.inf
+    return x, u_ref, BoxRegion(centre, half)
+
+
+def _numpy_filter(filt, x, u_ref, region):
+    """SafetyFilter.__call__ as numpy code (commit 9113a85): the barrier by np.hypot and einsum, the
+    fault test on row sums, the answer by np.where; today's solvers (tested on their own above)."""
+    from sparc.safety import _changed, solve_cbf_qp, solve_qp_daqp
+
+    system, lo, hi = filt.system, filt.system.u_min, filt.system.u_max
+    with np.errstate(all="ignore"):
+        if filt.relative_degree == 2:
+            h, A, b = filt._second_order(x, region)
+        else:
+            diff = system.position(x)[:, None, :] - np.clip(system.position(x)[:, None, :], region.lower, region.upper)
+            dist = np.hypot(diff[..., 0], diff[..., 1])
+            grad = np.einsum("bnp,bpx->bnx", diff / np.where(dist > 0, dist, 1.0)[..., None], system.position_jacobian(x))
+            h = dist - filt.d_safe
+            A = np.einsum("bkn,bnm->bkm", grad, system.g(x))
+            b = -filt.gamma * h - np.einsum("bkn,bn->bk", grad, system.f(x))
+        fault = ~np.isfinite(A.sum(axis=(1, 2)) + b.sum(axis=1) + u_ref.sum(axis=1))
+    A, b = np.where(fault[:, None, None], 0.0, A), np.where(fault[:, None], 0.0, b)
+    u_ref = np.where(fault[:, None], 0.0, u_ref)
+    exact = filt.backend == "exact" or (filt.backend == "auto" and (h.shape[1] == 1 or system.input_dim == 1))
+    sol = (solve_cbf_qp if exact else solve_qp_daqp)(u_ref, A, b, lo, hi)
+    ok = sol.feasible & ~fault
+    u = np.where(ok[:, None], sol.u, system.fallback_control(np.where(np.isfinite(x), x, 0.0)))
+    return dict(u=u, h=h, active=~ok | np.any(_changed(u, u_ref, lo, hi), axis=1), feasible=ok, fault=fault)
+
+
+@pytest.mark.parametrize("system, relative_degree", [(RoadVehicle1D(), 1), (DoubleIntegrator2D(), 1),
+                                                     (DoubleIntegrator2D(), 2), (_Unicycle(), 1)],
+                         ids=["road", "double-integrator", "double-integrator-order-2", "unicycle"])
+@pytest.mark.parametrize("agents", [1, 3])
+def test_compiled_filter_is_identical_to_the_numpy_filter(system, relative_degree, agents):
+    """SafetyFilter's compiled barrier (region_barrier, BoxRegion.distance), constraint rows, fault
+    test and answer against the same steps in numpy (:func:`_numpy_filter`): u, h, active, feasible
+    and fault to the last bit (the sign of a NaN apart), with both backends. The unicycle's ``Lf
+    h`` sums three products, which einsum adds in another order than in turn on CPUs with wide
+    vectors: its ``u`` is equal within rounding (the double integrator's two zeros hide the order)."""
+    rng = np.random.default_rng(40 + agents + 3 * relative_degree + system.state_dim)
+    x, u_ref, region = _filter_problem(rng, system, agents)
+    backends = ("auto", "daqp") if agents > 1 and system.input_dim > 1 else ("auto", "exact")
+    for backend in backends:
+        filt = SafetyFilter(system=system, d_safe=1.0, gamma=rng.choice([0.5, 1.0, 3.0]), backend=backend,
+                            relative_degree=relative_degree)
+        want, got = _numpy_filter(filt, x, u_ref, region), filt(x, u_ref, region)
+        assert got.fault.any() and (~got.fault).any() and got.active.any() and (~got.feasible).any()
+        for name, b in want.items():
+            a = getattr(got, name)
+            if isinstance(system, _Unicycle) and name == "u":
+                np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14, err_msg=f"u, backend {backend}")
+                continue
+            if a.dtype == float:
+                a, b = np.where(np.isnan(a), np.nan, a), np.where(np.isnan(b), np.nan, b)
+            np.testing.assert_array_equal(_bits(a), _bits(b), err_msg=f"{name}, backend {backend}")
+
+
+def test_a_finite_row_whose_sum_overflows_is_solved_not_a_fault():
+    """The fault test is per entry: finite constraints near the largest float are solved (and
+    checked), not answered with the fallback because their sum overflows."""
+    def huge(x, region):  # two constraints h = 1e308: b = -gamma h each, their sum -inf
+        return np.full((len(x), 2), 1e308), np.ones((len(x), 2, 1))
+
+    filt = SafetyFilter(system=RoadVehicle1D(), d_safe=1.0, barrier=huge)
+    out = filt(np.zeros((3, 1)), np.full((3, 1), 10.0), BoxRegion(np.zeros((3, 2, 2)), np.ones(2)))
+    assert not out.fault.any() and out.feasible.all() and not out.active.any()
+    np.testing.assert_array_equal(out.u, 10.0)
+
+
+def test_a_barrier_or_system_of_the_wrong_shape_is_refused_before_the_kernels():
+    """The compiled rows index without bounds checks: a shape that passed the probe but is wrong
+    at another batch is refused with the shapes named."""
+    def fickle(x, region):  # right on the probe's 3 rows, one constraint short elsewhere
+        k = 2 if len(x) == 3 else 1
+        return np.zeros((len(x), k)), np.zeros((len(x), 2, 1))
+
+    filt = SafetyFilter(system=RoadVehicle1D(), d_safe=1.0, barrier=fickle)
+    with pytest.raises(ShapeError, match=r"gradient \(batch, K, n\).*got h \(5, 1\), gradient \(5, 2, 1\)"):
+        filt(np.zeros((5, 1)), np.zeros((5, 1)), BoxRegion(np.zeros((5, 2, 2)), np.ones(2)))
+
+    class NoBrake(RoadVehicle1D):
+        def fallback_control(self, x):
+            return np.zeros(len(x))
+
+    with pytest.raises(ShapeError, match=r"NoBrake.fallback_control must give \(batch, m\) = \(5, 1\); got \(5,\)"):
+        SafetyFilter(system=NoBrake(), d_safe=1.0)(np.zeros((5, 1)), np.zeros((5, 1)),
+                                                   BoxRegion(np.zeros((5, 1, 2)), np.ones(2)))

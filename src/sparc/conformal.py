@@ -23,6 +23,7 @@ import math
 import numba
 import numpy as np
 
+from sparc._numerics import clip
 from sparc._validation import as_array, check_alpha, check_choice, check_positive_int
 from sparc.errors import IncorrectOrderError, ShapeError
 
@@ -33,6 +34,7 @@ __all__ = [
     "BoxRegion",
     "ConformalCalibrator",
     "HorizonCalibrator",
+    "box_distance",
     "check_residuals",
     "conformal_quantile",
     "conformal_rank",
@@ -420,6 +422,31 @@ def _horizon_centres(y, velocity, steps, centre):
 
 
 @numba.njit(cache=True, nogil=True)
+def box_distance(px, py, cx, cy, hx, hy):
+    """``(d, n_x, n_y)``: the distance from ``(px, py)`` to the box ``[c - h, c + h]`` and its
+    gradient, as numpy computes :meth:`BoxRegion.distance`, to the last bit (the sign of a NaN
+    apart): ``diff = p - clip(p, c - h, c + h)`` (numpy's ``clip``: a NaN propagates, on a tie
+    the bound), ``d = hypot(diff)``, ``n = diff / d`` (``/ 1`` where ``d > 0`` fails)."""
+    dx = px - clip(px, cx - hx, cx + hx)
+    dy = py - clip(py, cy - hy, cy + hy)
+    # hypot(x, 0) is |x| exactly (NaN and infinities alike): the call is needed only off the axes
+    d = abs(dy) if dx == 0 else abs(dx) if dy == 0 else math.hypot(dx, dy)
+    scale = d if d > 0 else 1.0
+    return d, dx / scale, dy / scale
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_distances(p, centre, half, d, grad):
+    """:func:`box_distance` of ``p: (batch, N or 1, 2)`` to each box ``centre, half: (batch, N, 2)``,
+    into ``d: (batch, N)`` and ``grad: (batch, N, 2)``."""
+    for b in range(centre.shape[0]):
+        for i in range(centre.shape[1]):
+            j = i if p.shape[1] > 1 else 0
+            d[b, i], grad[b, i, 0], grad[b, i, 1] = box_distance(p[b, j, 0], p[b, j, 1], centre[b, i, 0],
+                                                                 centre[b, i, 1], half[b, i, 0], half[b, i, 1])
+
+
+@numba.njit(cache=True, nogil=True)
 def _contains_ring(points, centre, half, start, out):
     """``out[b, i] = all_j (centre - half <= points[:, :, (start + j) % k] <= centre + half)[b, i, j]``."""
     k = centre.shape[2]
@@ -491,10 +518,15 @@ class BoxRegion:
         ``d = ||p - clip(p, lower, upper)||``, shape ``(batch, N)``; gradient
         ``(p - clip(p)) / d``, shape ``(batch, N, 2)``, zero inside the box (where ``d = 0``).
         """
-        p = p[:, None, :] if p.ndim == 2 else p
-        diff = p - np.clip(p, self.lower, self.upper)
-        d = np.hypot(diff[..., 0], diff[..., 1])
-        grad = diff / np.where(d > 0, d, 1.0)[..., None]
+        p = np.asarray(p, dtype=float)
+        points = p[:, None, :] if p.ndim == 2 else p
+        centre = self.centre
+        if points.ndim != 3 or centre.ndim != 3 or points.shape[::2] != centre.shape[::2] or points.shape[1] not in (
+                1, centre.shape[1]):
+            raise ShapeError(f"p must be (batch, 2) or (batch, N, 2) for boxes of centre (batch, N, 2) = "
+                             f"{centre.shape}; got {p.shape}")
+        d, grad = np.empty(centre.shape[:2]), np.empty(centre.shape)
+        _box_distances(points, centre, np.broadcast_to(self.half_width, centre.shape), d, grad)
         return d, grad
 
     def distance_hessian(self, p) -> np.ndarray:

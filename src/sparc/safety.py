@@ -20,9 +20,9 @@ from typing import Callable, NamedTuple
 import numba
 import numpy as np
 
-from sparc._numerics import norm2d
+from sparc._numerics import clip, norm2d
 from sparc._validation import check_choice, check_positive
-from sparc.conformal import BoxRegion
+from sparc.conformal import BoxRegion, box_distance
 from sparc.errors import ShapeError
 from sparc.systems import ControlAffineSystem
 
@@ -38,9 +38,31 @@ class BarrierValue(NamedTuple):
 
 
 def region_barrier(system: ControlAffineSystem, x: np.ndarray, region: BoxRegion, d_safe: float) -> BarrierValue:
-    """``h(x) = dist(p(x), region) - d_safe`` and ``dh/dx = d dist/dp @ dp/dx`` for each agent."""
-    dist, grad_p = region.distance(system.position(x))
-    return BarrierValue(dist - d_safe, np.einsum("bnp,bpx->bnx", grad_p, system.position_jacobian(x)))
+    """``h(x) = dist(p(x), region) - d_safe`` and ``dh/dx = d dist/dp @ dp/dx`` for each agent
+    (:meth:`BoxRegion.distance`, compiled: :func:`_region_rows`)."""
+    p = np.asarray(system.position(x), dtype=float)
+    jac = np.asarray(system.position_jacobian(x), dtype=float)
+    centre = region.centre
+    if p.shape != (centre.shape[0], 2) or jac.shape != (len(p), 2, system.state_dim) or centre.ndim != 3:
+        raise ShapeError(f"position (batch, 2), its jacobian (batch, 2, {system.state_dim}) and the region's centre "
+                         f"(batch, N, 2) must share the batch; got {p.shape}, {jac.shape} and {centre.shape}")
+    h, grad = np.empty(centre.shape[:2]), np.empty(centre.shape[:2] + (system.state_dim,))
+    _region_rows(p, jac, centre, np.broadcast_to(region.half_width, centre.shape), float(d_safe), h, grad)
+    return BarrierValue(h, grad)
+
+
+@numba.njit(cache=True, nogil=True)
+def _region_rows(p, jac, centre, half, d_safe, h, grad):
+    """:func:`region_barrier` into ``h: (batch, N)`` and ``grad: (batch, N, n)``: ``h = d - d_safe``
+    and ``grad = n_0 J_0 + n_1 J_1`` (from 0.0, as numpy's einsum) for the distance ``d`` and its
+    gradient ``n`` (:func:`sparc.conformal.box_distance`) from ``p: (batch, 2)`` to each box
+    ``centre, half: (batch, N, 2)``, ``jac: (batch, 2, n)`` the position's jacobian."""
+    for b in range(centre.shape[0]):
+        for k in range(centre.shape[1]):
+            d, nx, ny = box_distance(p[b, 0], p[b, 1], centre[b, k, 0], centre[b, k, 1], half[b, k, 0], half[b, k, 1])
+            h[b, k] = d - d_safe
+            for s in range(jac.shape[2]):
+                grad[b, k, s] = 0.0 + nx * jac[b, 0, s] + ny * jac[b, 1, s]
 
 
 def _probe_barrier(barrier, system: ControlAffineSystem, batch: int = 3) -> None:
@@ -125,16 +147,10 @@ def _single_constraint(u_ref, a, b, u_min, u_max):
 @numba.njit(cache=True, nogil=True)
 def _clip(x, lower, upper):
     """``np.clip`` of one float with bounds given once for all rows: a NaN propagates, and on a tie
-    (``0.0`` against ``-0.0``) ``x`` is kept, as numpy does for such bounds."""
+    (``0.0`` against ``-0.0``) ``x`` is kept, as numpy does for such bounds (for bound arrays:
+    :func:`sparc._numerics.clip`)."""
     x = lower if lower > x or math.isnan(lower) else x
     return upper if upper < x or math.isnan(upper) else x
-
-
-@numba.njit(cache=True, nogil=True)
-def _clip_each(x, lower, upper):
-    """:func:`_clip` for bounds given row by row: on a tie the bound, as numpy does for bound arrays."""
-    x = x if x > lower or math.isnan(x) else lower
-    return x if x < upper or math.isnan(x) else upper
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
@@ -195,7 +211,7 @@ def _scalar_input(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
         lo_i = lower if lower > low or math.isnan(lower) else low
         hi_i = upper if upper < high or math.isnan(upper) else high
         ok = lo_i <= hi_i and sound
-        ui = _clip_each(ur, lo_i, hi_i) if ok else box
+        ui = clip(ur, lo_i, hi_i) if ok else box
         multiplier[i] = 0.0
         if ok and ui > ur and low >= lower:
             multiplier[i, k_lo] = 2.0 * (ui - ur) / a[i, k_lo]
@@ -368,11 +384,19 @@ class SafetyFilter:
         """
         if self.relative_degree == 2:
             return self._second_order(x, region)
-        barrier = (region_barrier(self.system, x, region, self.d_safe) if self.barrier is None
+        h, grad = (region_barrier(self.system, x, region, self.d_safe) if self.barrier is None
                    else self.barrier(x, region))
-        lf = np.einsum("bkn,bn->bk", barrier.grad, self.system.f(x))
-        lg = np.einsum("bkn,bnm->bkm", barrier.grad, self.system.g(x))
-        return barrier.h, lg, -self.gamma * barrier.h - lf
+        h, grad = np.asarray(h, dtype=float), np.asarray(grad, dtype=float)
+        f, g = np.asarray(self.system.f(x), dtype=float), np.asarray(self.system.g(x), dtype=float)
+        (batch, n), m = x.shape, self.system.input_dim
+        if h.ndim != 2 or grad.shape != h.shape + (n,) or len(h) != batch or f.shape != (batch, n) or g.shape != (
+                batch, n, m):
+            raise ShapeError(f"the barrier's h (batch, K) and gradient (batch, K, n), f(x) (batch, n) and g(x) (batch, "
+                             f"n, m) must agree with batch {batch}, n = {n}, m = {m}; got h {h.shape}, gradient "
+                             f"{grad.shape}, f {f.shape} and g {g.shape}")
+        A, b = np.empty(grad.shape[:2] + (m,)), np.empty(h.shape)
+        _lie_rows(h, grad, f, g, float(self.gamma), A, b)
+        return h, A, b
 
     def _second_order(self, x, region):
         system = self.system
@@ -397,21 +421,79 @@ class SafetyFilter:
         lo, hi = self.system.u_min, self.system.u_max
         with np.errstate(invalid="ignore"):
             h, A, b = self.constraints(x, region)
-        # one pass: a NaN or an infinity anywhere in a row makes its sum non-finite (x enters through b)
-        fault = ~np.isfinite(A.sum(axis=(1, 2)) + b.sum(axis=1) + u_ref.sum(axis=1))
-        if np.any(fault):  # solve the sound rows only; the faulty ones get the fallback
-            A, b = np.where(fault[:, None, None], 0.0, A), np.where(fault[:, None], 0.0, b)
-            u_ref = np.where(fault[:, None], 0.0, u_ref)
+        # the sound rows are solved; a faulty one (a NaN or an infinity in its A, b or u_ref; x enters
+        # through b) is solved as A = 0, b = 0, u_ref = 0 and gets the fallback
+        fault, u_sound = np.empty(len(x), bool), np.empty_like(u_ref)
+        _sound_rows(A, b, u_ref, fault, u_sound)
         agents = h.shape[1]
         if self.backend == "exact" or (self.backend == "auto" and (agents == 1 or self.system.input_dim == 1)):
-            sol = solve_cbf_qp(u_ref, A, b, lo, hi)
+            sol = solve_cbf_qp(u_sound, A, b, lo, hi)
         else:
-            sol = solve_qp_daqp(u_ref, A, b, lo, hi)
+            sol = solve_qp_daqp(u_sound, A, b, lo, hi)
+        fallback = np.asarray(self.system.fallback_control(np.where(np.isfinite(x), x, 0.0)), dtype=float)
+        if fallback.shape != u_ref.shape:
+            raise ShapeError(f"{type(self.system).__name__}.fallback_control must give (batch, m) = {u_ref.shape}; "
+                             f"got {fallback.shape}")
+        u, active = np.empty_like(u_ref), np.empty(len(x), bool)
         ok = sol.feasible & ~fault
-        fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))
-        u = np.where(ok[:, None], sol.u, fallback)
-        active = ~ok | np.any(_changed(u, u_ref, lo, hi), axis=1)
-        return FilterResult(u=u, h=h, active=active, feasible=sol.feasible & ~fault, fault=fault)
+        _applied(sol.u, ok, fallback, u_sound, lo, hi, u, active)
+        return FilterResult(u=u, h=h, active=active, feasible=ok, fault=fault)
+
+
+@numba.njit(cache=True, nogil=True)
+def _lie_rows(h, grad, f, g, gamma, A, b):
+    """The CBF constraints ``A u >= b`` of a relative-degree-1 barrier: ``A = Lg h = grad g:
+    (batch, K, m)`` and ``b = -gamma h - Lf h = -gamma h - grad f: (batch, K)``, from ``h: (batch,
+    K)``, ``grad: (batch, K, n)``, ``f: (batch, n)``, ``g: (batch, n, m)``. Each sum starts at 0.0
+    and adds over ``n`` in order, as numpy's einsum does for ``n <= 2`` (for larger ``n`` einsum's
+    order depends on the CPU's vector width: the two agree within rounding)."""
+    for i in range(grad.shape[0]):
+        for k in range(grad.shape[1]):
+            lf = 0.0
+            for s in range(grad.shape[2]):
+                lf += grad[i, k, s] * f[i, s]
+            b[i, k] = -gamma * h[i, k] - lf
+            for c in range(g.shape[2]):
+                lg = 0.0
+                for s in range(grad.shape[2]):
+                    lg += grad[i, k, s] * g[i, s, c]
+                A[i, k, c] = lg
+
+
+@numba.njit(cache=True, nogil=True)
+def _sound_rows(A, b, u_ref, fault, u_sound):
+    """``fault[i]``: an entry of ``A[i]: (K, m)``, ``b[i]: (K,)`` or ``u_ref[i]: (m,)`` is not
+    finite; there ``A[i]``, ``b[i]`` (in place) and ``u_sound[i]`` are 0, elsewhere ``u_sound[i] =
+    u_ref[i]``. Column by column, each a pass over the rows (a loop that vectorises)."""
+    batch = A.shape[0]
+    probe = np.zeros(batch)  # v * 0 is a zero for a finite v, NaN for a NaN or an infinity
+    for k in range(A.shape[1]):
+        for i in range(batch):
+            probe[i] += b[i, k] * 0.0
+        for c in range(A.shape[2]):
+            for i in range(batch):
+                probe[i] += A[i, k, c] * 0.0
+    for c in range(u_ref.shape[1]):
+        for i in range(batch):
+            probe[i] += u_ref[i, c] * 0.0
+    u_sound[:] = u_ref
+    for i in range(batch):
+        fault[i] = probe[i] != probe[i]
+        if fault[i]:
+            A[i], b[i], u_sound[i] = 0.0, 0.0, 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _applied(u_qp, ok, fallback, u_ref, lower, upper, u, active):
+    """``u = u_qp`` where ``ok``, else ``fallback`` (all ``(batch, m)``), and ``active``: not ``ok``,
+    or some ``|u - clip(u_ref)| > tol (1 + |u|)`` (:func:`_changed`)."""
+    for i in range(u.shape[0]):
+        changed = False
+        for c in range(u.shape[1]):
+            u[i, c] = value = u_qp[i, c] if ok[i] else fallback[i, c]
+            changed = changed or abs(value - clip(u_ref[i, c], lower[c], upper[c])) > (
+                FEASIBILITY_TOLERANCE * (1.0 + abs(value)))
+        active[i] = not ok[i] or changed
 
 
 @numba.njit(cache=True, nogil=True)
