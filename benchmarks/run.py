@@ -167,8 +167,28 @@ def machine() -> dict:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         cpus = os.cpu_count()
-    return {"cpus": cpus, "platform": platform.platform(), "python": platform.python_version(),
-            "numpy": np.__version__, "torch": torch.__version__, "load_average": list(os.getloadavg())}
+    return {"cpus": cpus, "cpu": _cpu_model(), "platform": platform.platform(), "python": platform.python_version(),
+            "numpy": np.__version__, "numpy_simd": _numpy_simd(), "torch": torch.__version__,
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(), "load_average": list(os.getloadavg())}
+
+
+def _cpu_model() -> str | None:
+    """The processor's name (``/proc/cpuinfo``; None elsewhere): BLAS and numpy pick their kernels,
+    and so the last bits of fits and sums, by the processor."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            return next((line.split(":", 1)[1].strip() for line in info if line.startswith("model name")), None)
+    except OSError:
+        return None
+
+
+def _numpy_simd() -> list[str]:
+    """The vector extensions numpy's kernels use on this processor (einsum's sum order depends on their width)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__
+    except ImportError:  # pragma: no cover - a numpy without the table
+        return []
+    return sorted(name for name in ("AVX2", "FMA3", "AVX512F", "AVX512_SKX", "ASIMD") if __cpu_features__.get(name))
 
 
 # ---------------------------------------------------------------------------------------------
