@@ -5,6 +5,7 @@ import pytest
 
 from oracle import OraclePredictor
 from sparc.control import ReferenceController, SPARCController
+from sparc.errors import ShapeError
 from sparc.metrics import clopper_pearson, summarise
 from sparc.models.pedestrians import CoupledGaussianPedestrian
 from sparc.models.scenarios import CrosswalkScenario
@@ -372,3 +373,34 @@ def test_rows_independent_is_not_inherited_and_rows_are_checked_before_anything_
     action = runtime.act_batch(np.zeros((4, 1)), np.zeros((4, 1, 2)), np.full((4, 1), 2, np.float32),
                                rows=np.array([1, 3]))
     assert action.u.dtype == np.float32 and action.u.shape == (4, 1)
+
+
+def test_compiled_segment_distance_is_numpys_to_the_last_bit():
+    """segment_distance against its numpy formula on random motions with zeros, signed zeros,
+    NaN, infinities, huge and tiny values and agents moving with the vehicle (``dd = 0``)."""
+    from sparc.scenarios import segment_distance
+
+    def numpy_formula(p0, p1, y0, y1):
+        d0 = y0 - p0[:, None, :]
+        dd = (y1 - p1[:, None, :]) - d0
+        d0x, d0y, ddx, ddy = d0[..., 0], d0[..., 1], dd[..., 0], dd[..., 1]
+        den = ddx * ddx + ddy * ddy
+        s = np.clip(-(d0x * ddx + d0y * ddy) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        return np.hypot(d0x + s * ddx, d0y + s * ddy)
+
+    rng = np.random.default_rng(5)
+    special = np.array([0.0, -0.0, 1.0, np.nan, np.inf, -np.inf, 1e-300, 1e300])
+
+    def draw(shape):
+        a = rng.normal(size=shape) * 10.0 ** rng.integers(-5, 5, shape)
+        odd = rng.random(shape) < 0.05
+        a[odd] = rng.choice(special, odd.sum())
+        return a
+
+    p0, p1, y0, y1 = draw((20_000, 2)), draw((20_000, 2)), draw((20_000, 3, 2)), draw((20_000, 3, 2))
+    y1[:500] = y0[:500] + (p1[:500] - p0[:500])[:, None]
+    with np.errstate(all="ignore"):
+        got, want = segment_distance(p0, p1, y0, y1), numpy_formula(p0, p1, y0, y1)
+    np.testing.assert_array_equal(*(np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (got, want)))
+    with pytest.raises(ShapeError, match=r"p0, p1 must be \(batch, 2\) and y0, y1 \(batch, N, 2\)"):
+        segment_distance(p0, p1, y0[:10], y1)

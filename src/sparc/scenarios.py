@@ -6,14 +6,17 @@ A scenario ties one controlled system to its uncontrollable agents. The paper's 
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import is_dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from sparc._io import describe, jsonable, parameters
 from sparc.agents import AgentModel
+from sparc.errors import ShapeError
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["InitialState", "Scenario", "segment_distance"]
@@ -96,13 +99,28 @@ def segment_distance(p0: np.ndarray, p1: np.ndarray, y0: np.ndarray, y1: np.ndar
     ``min_{s in [0, 1]} ||(p0 + s (p1 - p0)) - (y0 + s (y1 - y0))||`` for vehicle positions
     ``p0, p1: (batch, 2)`` and agent positions ``y0, y1: (batch, N, 2)``; returns ``(batch, N)``.
     Checking the whole step, not only its ends, catches a fast vehicle passing through the
-    collision circle between two samples.
+    collision circle between two samples. Compiled (:func:`_segment_distances`).
     """
-    d0 = y0 - p0[:, None, :]
-    dd = (y1 - p1[:, None, :]) - d0
-    d0x, d0y, ddx, ddy = d0[..., 0], d0[..., 1], dd[..., 0], dd[..., 1]
-    den = ddx * ddx + ddy * ddy
-    s = np.clip(-(d0x * ddx + d0y * ddy) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-    return np.hypot(d0x + s * ddx, d0y + s * ddy)
+    p0, p1, y0, y1 = (np.asarray(a, dtype=float) for a in (p0, p1, y0, y1))
+    if p0.ndim != 2 or p0.shape[1] != 2 or p1.shape != p0.shape or y0.ndim != 3 or y0.shape[::2] != p0.shape or (
+            y1.shape != y0.shape):
+        raise ShapeError(f"p0, p1 must be (batch, 2) and y0, y1 (batch, N, 2) of one batch; got {p0.shape}, "
+                         f"{p1.shape}, {y0.shape} and {y1.shape}")
+    out = np.empty(y0.shape[:2])
+    _segment_distances(p0, p1, y0, y1, out)
+    return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _segment_distances(p0, p1, y0, y1, out):
+    """:func:`segment_distance` into ``out: (batch, N)``, with numpy's rounded operations: ``d0 = y0
+    - p0``, ``dd = (y1 - p1) - d0``, ``s = clip(-(d0 . dd) / |dd|^2, 0, 1)`` (``/ 1`` where ``|dd|^2
+    > 0`` fails; the dot products as written, left to right), ``hypot(d0 + s dd)``."""
+    for b in range(y0.shape[0]):
+        for i in range(y0.shape[1]):
+            d0x, d0y = y0[b, i, 0] - p0[b, 0], y0[b, i, 1] - p0[b, 1]
+            ddx, ddy = (y1[b, i, 0] - p1[b, 0]) - d0x, (y1[b, i, 1] - p1[b, 1]) - d0y
+            den = ddx * ddx + ddy * ddy
+            s = -(d0x * ddx + d0y * ddy) / (den if den > 0 else 1.0)
+            s = 1.0 if 1.0 < s else 0.0 if 0.0 > s else s  # np.clip(s, 0.0, 1.0): NaN and -0.0 kept
+            out[b, i] = math.hypot(d0x + s * ddx, d0y + s * ddy)

@@ -45,7 +45,9 @@ class RoadVehicle1D(ControlAffineSystem):
         return np.ones((x.shape[0], 1, 1))
 
     def position(self, x):
-        return np.stack([x[:, 0], np.full(x.shape[0], self.lane_y)], axis=-1)
+        p = np.empty((x.shape[0], 2))
+        p[:, 0], p[:, 1] = x[:, 0], self.lane_y
+        return p
 
     def position_jacobian(self, x):
         jac = np.zeros((x.shape[0], 2, 1))
@@ -58,7 +60,9 @@ class RoadVehicle1D(ControlAffineSystem):
 
     def velocity(self, x, u):
         """``(u, 0)``: the vehicle drives along the lane at speed ``u``."""
-        return np.stack([u[:, 0], np.zeros(len(u))], axis=-1)
+        v = np.zeros((len(u), 2))
+        v[:, 0] = u[:, 0]
+        return v
 
     def step(self, x, u, dt):
         """Exact: ``s + dt * u``."""
