@@ -154,7 +154,7 @@ def _bits(a):
 
 
 def test_box_distance_is_numpys_to_the_last_bit():
-    """The compiled BoxRegion.distance against numpy's formula, per batch and per box points: inside,
+    """The compiled BoxRegion.distance and contains against numpy's formulas, per batch and per box points: inside,
     on the edge, 1 ulp off it, on the axes through the box (where hypot is skipped), infinite and
     empty boxes, NaN."""
     rng = np.random.default_rng(44)
@@ -169,7 +169,8 @@ def test_box_distance_is_numpys_to_the_last_bit():
             diff = q - np.clip(q, region.lower, region.upper)
         want_d = np.hypot(diff[..., 0], diff[..., 1])
         want_grad = diff / np.where(want_d > 0, want_d, 1.0)[..., None]
+        np.testing.assert_array_equal(region.contains(p), np.all((q >= region.lower) & (q <= region.upper), axis=-1))
         for a, b in ((d, want_d), (grad, want_grad)):
             np.testing.assert_array_equal(_bits(np.where(np.isnan(a), np.nan, a)), _bits(np.where(np.isnan(b), np.nan, b)))
-    with pytest.raises(ShapeError, match=r"p must be \(batch, 2\) or \(batch, N, 2\) for boxes of centre"):
+    with pytest.raises(ShapeError, match=r"points must be \(batch, 2\) or \(batch, N, 2\) for boxes of centre"):
         region.distance(np.zeros((4000, 2, 2)))

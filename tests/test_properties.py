@@ -32,7 +32,7 @@ def test_rank_is_the_smallest_valid_one(n, alpha):
     assert k >= (n + 1) * (1 - alpha) - 1e-9 and k - 1 < (n + 1) * (1 - alpha) + 1e-9
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)  # no deadline: the first example may compile a numba kernel
 @given(arrays(np.float64, (3, 2), elements=finite), arrays(np.float64, (3, 2), elements=st.floats(0, 50)),
        arrays(np.float64, (3, 2), elements=finite))
 def test_distance_is_zero_exactly_inside(centre, half, p):
@@ -44,7 +44,7 @@ def test_distance_is_zero_exactly_inside(centre, half, p):
     assert np.all(g[inside] == 0)
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.integers(1, 3).flatmap(lambda m: st.tuples(
     arrays(np.float64, (4, m), elements=finite), arrays(np.float64, (4, m), elements=st.floats(-5, 5)),
     arrays(np.float64, (4,), elements=finite), arrays(np.float64, (m,), elements=st.floats(0.01, 10)))))
@@ -62,7 +62,7 @@ def test_filter_output_respects_bounds_and_constraint_when_feasible(args):
     np.testing.assert_array_equal(f, best >= b)
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(arrays(np.float64, (6, 1), elements=st.floats(-20, 20)), arrays(np.float64, (6, 3, 1), elements=st.floats(-5, 5)),
        arrays(np.float64, (6, 3), elements=st.floats(-30, 30)))
 def test_one_input_several_constraints(u_ref, A, b):

@@ -447,6 +447,19 @@ def _box_distances(p, centre, half, d, grad):
 
 
 @numba.njit(cache=True, nogil=True)
+def _contains(p, centre, half, out):
+    """``out[b, i]``: ``centre - half <= p <= centre + half`` in both coordinates, for points ``p:
+    (batch, N or 1, 2)`` and boxes ``centre, half: (batch, N, 2)``."""
+    for b in range(centre.shape[0]):
+        for i in range(centre.shape[1]):
+            j = i if p.shape[1] > 1 else 0
+            out[b, i] = True
+            for a in range(2):
+                c, h, q = centre[b, i, a], half[b, i, a], p[b, j, a]
+                out[b, i] = out[b, i] and c - h <= q <= c + h
+
+
+@numba.njit(cache=True, nogil=True)
 def _contains_ring(points, centre, half, start, out):
     """``out[b, i] = all_j (centre - half <= points[:, :, (start + j) % k] <= centre + half)[b, i, j]``."""
     k = centre.shape[2]
@@ -493,11 +506,26 @@ class BoxRegion:
         return np.prod(2.0 * self.half_width, axis=-1)
 
     def contains(self, points) -> np.ndarray:
-        """Whether each agent's point lies in its box (boundary included): ``(batch, N, 2) -> (batch, N)``.
+        """Whether each agent's point lies in its box (boundary included): ``(batch, N or 1, 2) ->
+        (batch, N)``.
 
-        Tested against the same ``lower`` and ``upper`` as :meth:`distance`, so that a point is
-        contained exactly when its distance is zero."""
-        return np.all((points >= self.lower) & (points <= self.upper), axis=-1)
+        Tested against the same ``centre -+ half_width`` as :meth:`distance`, so that a point is
+        contained exactly when its distance is zero (compiled: :func:`_contains`)."""
+        points, centre = self._points(points), self.centre
+        out = np.empty(centre.shape[:2], bool)
+        _contains(points, centre, np.broadcast_to(self.half_width, centre.shape), out)
+        return out
+
+    def _points(self, p) -> np.ndarray:
+        """``p: (batch, 2)`` or ``(batch, N or 1, 2)`` as ``(batch, N or 1, 2)`` floats, or a ShapeError."""
+        p = np.asarray(p, dtype=float)
+        points = p[:, None, :] if p.ndim == 2 else p
+        centre = self.centre
+        if points.ndim != 3 or centre.ndim != 3 or points.shape[::2] != centre.shape[::2] or points.shape[1] not in (
+                1, centre.shape[1]):
+            raise ShapeError(f"points must be (batch, 2) or (batch, N, 2) for boxes of centre (batch, N, 2) = "
+                             f"{centre.shape}; got {p.shape}")
+        return points
 
     def contains_ring(self, points, start: int) -> np.ndarray:
         """Whether every agent lies in each of its ``k`` boxes (``centre: (batch, N, k, 2)``, boundary
@@ -518,13 +546,7 @@ class BoxRegion:
         ``d = ||p - clip(p, lower, upper)||``, shape ``(batch, N)``; gradient
         ``(p - clip(p)) / d``, shape ``(batch, N, 2)``, zero inside the box (where ``d = 0``).
         """
-        p = np.asarray(p, dtype=float)
-        points = p[:, None, :] if p.ndim == 2 else p
-        centre = self.centre
-        if points.ndim != 3 or centre.ndim != 3 or points.shape[::2] != centre.shape[::2] or points.shape[1] not in (
-                1, centre.shape[1]):
-            raise ShapeError(f"p must be (batch, 2) or (batch, N, 2) for boxes of centre (batch, N, 2) = "
-                             f"{centre.shape}; got {p.shape}")
+        points, centre = self._points(p), self.centre
         d, grad = np.empty(centre.shape[:2]), np.empty(centre.shape)
         _box_distances(points, centre, np.broadcast_to(self.half_width, centre.shape), d, grad)
         return d, grad
