@@ -404,3 +404,34 @@ def test_compiled_segment_distance_is_numpys_to_the_last_bit():
     np.testing.assert_array_equal(*(np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (got, want)))
     with pytest.raises(ShapeError, match=r"p0, p1 must be \(batch, 2\) and y0, y1 \(batch, N, 2\)"):
         segment_distance(p0, p1, y0[:10], y1)
+
+
+def test_compiled_tally_counts_motion_as_numpy():
+    """EpisodeTally's compiled first pass (speed, first collisions, stopped, speed sums, live steps)
+    against its numpy formulas over steps with NaN and infinite velocities and dying episodes."""
+    from sparc.control import Action
+    from sparc.metrics import EpisodeTally
+
+    rng = np.random.default_rng(8)
+    batch, agents = 5000, 3
+    tally = EpisodeTally(batch, agents, stopped_speed=0.5)
+    step, stopped, speed_sum, live_steps = np.full(batch, -1), np.zeros(batch, bool), np.zeros(batch), np.zeros(batch, int)
+    death = rng.integers(0, 40, batch)
+    for t in range(40):
+        live = t < death
+        velocity = rng.normal(size=(batch, 2)) * rng.choice([0.1, 1.0, 10.0], (batch, 1))
+        velocity[rng.random(batch) < 0.01, 0] = rng.choice([np.nan, np.inf])
+        collided = rng.random((batch, agents)) < 0.01
+        tally.step(t, live, velocity, collided, np.zeros((batch, agents, 2)), Action(u=np.zeros((batch, 1))))
+        speed = np.sqrt(np.einsum("bk,bk->b", velocity, velocity))
+        new = np.any(collided, axis=1) & live & (step < 0)
+        step[new], stopped[new] = t, speed[new] < 0.5
+        with np.errstate(invalid="ignore"):
+            speed_sum += speed * live
+        live_steps += live
+    np.testing.assert_array_equal(tally.collision_step, step)
+    np.testing.assert_array_equal(tally.stopped, stopped)
+    bits = [np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (tally.speed_sum, speed_sum)]  # a NaN's sign apart
+    np.testing.assert_array_equal(*bits)
+    assert np.isnan(speed_sum).any() and np.isfinite(speed_sum).any()
+    np.testing.assert_array_equal(tally.live_steps, live_steps)

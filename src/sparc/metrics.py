@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 from scipy.stats import binomtest
 
@@ -92,13 +94,9 @@ class EpisodeTally:
              action: "Action", rows: np.ndarray | None = None) -> None:
         """``rows``: the episodes the action's region, filter and horizon region cover (sorted
         indices, every live one among them; None: all)."""
-        speed = np.sqrt(np.einsum("bk,bk->b", velocity, velocity))
-        hit = np.any(collided, axis=1) & live
-        new = hit & (self.collision_step < 0)
-        self.collision_step[new] = t
-        self.stopped[new] = speed[new] < self.stopped_speed
-        self.speed_sum += speed * live
-        self.live_steps += live
+        new = np.empty(len(live), bool)
+        _count_motion(t, live, np.asarray(velocity, dtype=float), collided, self.stopped_speed, self.collision_step,
+                      self.stopped, self.speed_sum, self.live_steps, new)
         sel = slice(None) if rows is None else rows
         live_sel = live[sel]
         first = np.flatnonzero(new[sel])  # new collisions, as positions in sel
@@ -135,6 +133,24 @@ class EpisodeTally:
                               self.regions, self.infeasible, self.faults, self.active, self.speed_sum / live,
                               np.where(self.regions > 0, self.area_sum / np.maximum(self.regions, 1), np.nan),
                               self.live_steps, self.horizon_steps, self.horizon_covered, self.horizon_agent_covered)
+
+
+@numba.njit(cache=True, nogil=True)
+def _count_motion(t, live, velocity, collided, stopped_speed, collision_step, stopped, speed_sum, live_steps, new):
+    """The first step of :meth:`EpisodeTally.step`, row by row: ``speed = sqrt(0 + v_x^2 + v_y^2)``
+    (as numpy's einsum and sqrt), ``new``: a first collision of a live episode (any of ``collided:
+    (batch, N)``), which records ``t`` and whether ``speed < stopped_speed``; ``speed_sum +=
+    speed * live``, ``live_steps += live``."""
+    for b in range(live.size):
+        speed = math.sqrt(0.0 + velocity[b, 0] * velocity[b, 0] + velocity[b, 1] * velocity[b, 1])
+        hit = False
+        for i in range(collided.shape[1]):
+            hit = hit or collided[b, i]
+        new[b] = hit and live[b] and collision_step[b] < 0
+        if new[b]:
+            collision_step[b], stopped[b] = t, speed < stopped_speed
+        speed_sum[b] += speed * (1.0 if live[b] else 0.0)
+        live_steps[b] += live[b]
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
