@@ -85,3 +85,28 @@ def test_training_tensors_are_standardised_block_by_block_with_the_same_bits():
         got = _scaled(a, mean, std, rows=64)
     assert got.dtype == torch.float32
     np.testing.assert_array_equal(got.numpy(), expected)
+
+
+def test_compiled_joint_state_and_push_are_numpys():
+    """joint_state against np.concatenate (batch and trajectory axes, float32 and float64) and
+    HistoryBuffer.push against the numpy shift, value for value; wrong shapes are refused."""
+    from sparc.prediction import HistoryBuffer, joint_state
+
+    rng = np.random.default_rng(12)
+    for lead, dtype in (((300,), float), ((7, 40), float), ((50,), np.float32)):
+        p, v, y = (rng.normal(size=lead + shape).astype(dtype) for shape in ((2,), (2,), (3, 2)))
+        got = joint_state(p, v, y)
+        want = np.concatenate([p, v, y.reshape(lead + (6,))], axis=-1)
+        assert got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+    buffer, window = HistoryBuffer(4), None
+    for _ in range(6):
+        z = rng.normal(size=(300, 10)) * 1e3
+        got = buffer.push(z).copy()
+        window = np.repeat(z.astype(np.float32)[:, None], 4, axis=1) if window is None else np.concatenate(
+            [window[:, 1:], z.astype(np.float32)[:, None]], axis=1)
+        np.testing.assert_array_equal(got, window)
+    with pytest.raises(ShapeError, match=r"z must be \(batch, F\) = \(300, 10\) as the first push; got \(300, 9\)"):
+        buffer.push(z[:, :9])
+    with pytest.raises(ShapeError, match=r"y \(\.\.\., N, 2\) with the same leading axes; got \(5, 2\), \(5, 2\) and \(4, 1, 2\)"):
+        joint_state(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((4, 1, 2)))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+import numba
 import numpy as np
 
 from sparc._validation import check_positive_int
@@ -19,8 +20,27 @@ __all__ = ["joint_state", "history_windows", "HistoryBuffer", "Predictor", "Hori
 
 
 def joint_state(vehicle_position: np.ndarray, vehicle_velocity: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """``Z = (p, v, Y_1, ..., Y_N)``: ``(batch, 2), (batch, 2), (batch, N, 2) -> (batch, 4 + 2N)``."""
-    return np.concatenate([vehicle_position, vehicle_velocity, y.reshape(y.shape[0], -1)], axis=1)
+    """``Z = (p, v, Y_1, ..., Y_N)``: ``(..., 2), (..., 2), (..., N, 2) -> (..., 4 + 2N)`` (any leading
+    axes, e.g. ``(batch,)`` or ``(trajectories, steps)``), of their common dtype."""
+    p, v, y = np.asarray(vehicle_position), np.asarray(vehicle_velocity), np.asarray(y)
+    lead = p.shape[:-1]
+    if p.shape != lead + (2,) or v.shape != p.shape or y.ndim != p.ndim + 1 or y.shape[:-2] != lead or y.shape[-1] != 2:
+        raise ShapeError(f"vehicle_position and vehicle_velocity must be (..., 2) and y (..., N, 2) with the same "
+                         f"leading axes; got {p.shape}, {v.shape} and {y.shape}")
+    rows = int(np.prod(lead, dtype=np.int64))
+    out = np.empty(lead + (4 + 2 * y.shape[-2],), np.result_type(p, v, y))
+    _joint_rows(p.reshape(rows, 2), v.reshape(rows, 2), y.reshape(rows, -1), out.reshape(rows, -1))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _joint_rows(p, v, y, out):
+    """``out[r] = (p[r], v[r], y[r])``: ``(R, 2), (R, 2), (R, 2N) -> (R, 4 + 2N)`` (one pass;
+    ``np.concatenate`` copies each part with inner loops of length 2)."""
+    for r in range(out.shape[0]):
+        out[r, 0], out[r, 1], out[r, 2], out[r, 3] = p[r, 0], p[r, 1], v[r, 0], v[r, 1]
+        for c in range(y.shape[1]):
+            out[r, 4 + c] = y[r, c]
 
 
 def history_windows(z: np.ndarray, history: int) -> np.ndarray:
@@ -45,13 +65,26 @@ class HistoryBuffer:
 
     def push(self, z: np.ndarray) -> np.ndarray:
         """Append ``z: (batch, F)`` (the first push fills the window) and return the window."""
-        z = z.astype(np.float32, copy=False)
+        z = np.asarray(z)
         if self.window is None:
-            self.window = np.repeat(z[:, None, :], self.history, axis=1)
+            self.window = np.repeat(z.astype(np.float32)[:, None, :], self.history, axis=1)
+        elif z.shape != (self.window.shape[0], self.window.shape[2]):
+            raise ShapeError(f"z must be (batch, F) = ({self.window.shape[0]}, {self.window.shape[2]}) as the first "
+                             f"push; got {z.shape}")
         else:
-            self.window[:, :-1] = self.window[:, 1:]
-            self.window[:, -1] = z
+            _shift_in(self.window, z)
         return self.window
+
+
+@numba.njit(cache=True, nogil=True)
+def _shift_in(window, z):
+    """``window[:, :-1] = window[:, 1:]`` then ``window[:, -1] = float32(z)``, one row at a time:
+    ``(batch, H, F)`` float32, ``z: (batch, F)``."""
+    for b in range(window.shape[0]):
+        for s in range(window.shape[1] - 1):
+            window[b, s] = window[b, s + 1]
+        for c in range(window.shape[2]):
+            window[b, -1, c] = np.float32(z[b, c])
 
 
 @runtime_checkable
