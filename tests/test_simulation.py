@@ -435,3 +435,35 @@ def test_compiled_tally_counts_motion_as_numpy():
     np.testing.assert_array_equal(*bits)
     assert np.isnan(speed_sum).any() and np.isfinite(speed_sum).any()
     np.testing.assert_array_equal(tally.live_steps, live_steps)
+
+
+def test_compiled_pedestrian_mean_is_the_numpy_formula():
+    """CoupledGaussianPedestrian.mean_velocity (two compiled passes around numpy's tanh and exp)
+    against its numpy formula, value for value, over batch sizes and pedestrian counts whose buffers
+    end mid-vector, with far, near, tiny and huge gaps, NaN and infinite inputs."""
+    def numpy_formula(ped, p, v, y):
+        c = ped.config
+        rel_x, rel_y = y[..., 0] - p[:, None, 0], y[..., 1] - p[:, None, 1]
+        speed = np.clip(v[:, None, 0] * (1.0 / ped.vehicle_speed_max), 0.0, 1.0)
+        passed = 0.5 + 0.5 * np.tanh((0.5 / c.cutoff_length) * rel_x)
+        tau = speed * passed * np.exp(np.maximum(rel_x, 0.0) * (-1.0 / c.reaction_length))
+        near = np.exp(np.hypot(rel_x, rel_y) * (-1.0 / c.personal_space))
+        e = (y[..., 0] - ped.crosswalk_centre) * (2.0 / ped.crosswalk_width)
+        out = np.empty(y.shape)
+        out[..., 0] = (c.evade_speed * tau + c.keep_away_speed * near) * np.tanh(rel_x) - c.centre_speed * np.tanh(e * e * e)
+        out[..., 1] = (c.crossing_direction * c.walk_speed) * (1.0 - c.slow_down * tau)
+        return out
+
+    rng = np.random.default_rng(9)
+    ped = CoupledGaussianPedestrian()
+    for batch, agents in ((1, 1), (7, 3), (2001, 1), (333, 9)):
+        p = np.stack([rng.uniform(-10, 90, batch), np.full(batch, 12.5)], 1)
+        v = np.stack([rng.uniform(-2, 17, batch), np.zeros(batch)], 1)
+        y = np.stack([rng.uniform(30, 54, (batch, agents)), rng.uniform(-5, 30, (batch, agents))], -1)
+        y *= rng.choice([1.0, 1.0, 1e-3, 1e3], (batch, agents, 1))
+        y[0, 0, 0], v[-1, 0] = np.nan, np.inf
+        with np.errstate(all="ignore"):
+            got, want = ped.mean_velocity(p, v, y), numpy_formula(ped, p, v, y)
+        np.testing.assert_array_equal(*(np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (got, want)))
+    with pytest.raises(ShapeError, match=r"y \(batch, N, 2\); got \(3, 2\), \(3, 2\) and \(2, 1, 2\)"):
+        ped.mean_velocity(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((2, 1, 2)))

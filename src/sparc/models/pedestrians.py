@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 
 from sparc._io import jsonable
 from sparc.agents import AgentModel
-from sparc.errors import ConfigError
+from sparc.errors import ConfigError, ShapeError
 
 __all__ = ['PedestrianConfig', 'CoupledGaussianPedestrian']
 
@@ -75,18 +77,24 @@ class CoupledGaussianPedestrian(AgentModel):
         self._sigma = np.asarray(self.config.sigma, dtype=float)
 
     def mean_velocity(self, vehicle_position, vehicle_velocity, y):
-        """``phi(X, Y)``: ``(batch, 2), (batch, 2), (batch, N, 2) -> (batch, N, 2)``."""
+        """``phi(X, Y)``: ``(batch, 2), (batch, 2), (batch, N, 2) -> (batch, N, 2)``.
+
+        Two compiled passes (:func:`_threat_arguments`, :func:`_mean_from`) around numpy's ``tanh``
+        and ``exp`` on one buffer each (numpy's vectorised versions; libm's, which a compiled loop
+        would call, differ from them in the last bit)."""
         c = self.config
-        rel_x = y[..., 0] - vehicle_position[:, None, 0]  # the gap g
-        rel_y = y[..., 1] - vehicle_position[:, None, 1]
-        speed = np.clip(vehicle_velocity[:, None, 0] * (1.0 / self.vehicle_speed_max), 0.0, 1.0)
-        passed = 0.5 + 0.5 * np.tanh((0.5 / c.cutoff_length) * rel_x)  # sigmoid(g / w)
-        tau = speed * passed * np.exp(np.maximum(rel_x, 0.0) * (-1.0 / c.reaction_length))
-        near = np.exp(np.hypot(rel_x, rel_y) * (-1.0 / c.personal_space))
-        e = (y[..., 0] - self.crosswalk_centre) * (2.0 / self.crosswalk_width)
+        p, v, y = (np.asarray(a, dtype=float) for a in (vehicle_position, vehicle_velocity, y))
+        if p.ndim != 2 or p.shape[1] != 2 or v.shape != p.shape or y.ndim != 3 or y.shape[::2] != p.shape:
+            raise ShapeError(f"vehicle_position, vehicle_velocity must be (batch, 2) and y (batch, N, 2); got "
+                             f"{p.shape}, {v.shape} and {y.shape}")
+        tanh_of, exp_of = np.empty((3,) + y.shape[:2]), np.empty((2,) + y.shape[:2])
+        _threat_arguments(p, y, 0.5 / c.cutoff_length, -1.0 / c.reaction_length, -1.0 / c.personal_space,
+                          self.crosswalk_centre, 2.0 / self.crosswalk_width, tanh_of, exp_of)
+        np.tanh(tanh_of, out=tanh_of)
+        np.exp(exp_of, out=exp_of)
         out = np.empty(y.shape)
-        out[..., 0] = (c.evade_speed * tau + c.keep_away_speed * near) * np.tanh(rel_x) - c.centre_speed * np.tanh(e * e * e)
-        out[..., 1] = (c.crossing_direction * c.walk_speed) * (1.0 - c.slow_down * tau)
+        _mean_from(v, 1.0 / self.vehicle_speed_max, tanh_of, exp_of, c.evade_speed, c.keep_away_speed, c.centre_speed,
+                   c.crossing_direction * c.walk_speed, c.slow_down, out)
         return out
 
     def sample_velocity(self, vehicle_position, vehicle_velocity, y, rng):
@@ -98,3 +106,33 @@ class CoupledGaussianPedestrian(AgentModel):
         return jsonable({"model": type(self).__name__, **asdict(self.config),
                          "crosswalk_centre": self.crosswalk_centre, "crosswalk_width": self.crosswalk_width,
                          "vehicle_speed_max": self.vehicle_speed_max})
+
+
+@numba.njit(cache=True, nogil=True)
+def _threat_arguments(p, y, sigmoid_scale, reach_scale, near_scale, centre, edge_scale, tanh_of, exp_of):
+    """The arguments of :meth:`CoupledGaussianPedestrian.mean_velocity`'s ``tanh`` and ``exp``, as
+    its numpy formulas round them: with the gap ``g = Y_par - s`` and ``r = hypot(g, Y_perp - y_v)``,
+    ``tanh_of = (g / (2 w), g, e^3)``, ``e = (Y_par - x_c) (2 / width)``, and ``exp_of = (max(g, 0)
+    (-1 / L), r (-1 / l_p))``; ``p: (batch, 2)``, ``y: (batch, N, 2)``, outputs ``(3 or 2, batch, N)``."""
+    for b in range(y.shape[0]):
+        for i in range(y.shape[1]):
+            gap, rel_y = y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1]
+            e = (y[b, i, 0] - centre) * edge_scale
+            tanh_of[0, b, i], tanh_of[1, b, i], tanh_of[2, b, i] = sigmoid_scale * gap, gap, e * e * e
+            ahead = gap if gap >= 0.0 or math.isnan(gap) else 0.0  # np.maximum(g, 0.0)
+            exp_of[0, b, i], exp_of[1, b, i] = ahead * reach_scale, math.hypot(gap, rel_y) * near_scale
+
+
+@numba.njit(cache=True, nogil=True)
+def _mean_from(v, speed_scale, tanh_of, exp_of, evade, keep_away, centre_speed, walk, slow_down, out):
+    """``phi`` from the ``tanh`` and ``exp`` of :func:`_threat_arguments`: ``speed = clip(v_x /
+    v_max, 0, 1)``, ``tau = speed sigmoid exp(-max(g, 0) / L)``, ``phi_par = (c_e tau + c_p
+    exp(-r / l_p)) tanh(g) - c_c tanh(e^3)``, ``phi_perp = d v_w (1 - c_s tau)``, into ``out: (batch,
+    N, 2)``, with the numpy formulas' rounded operations."""
+    for b in range(out.shape[0]):
+        speed = v[b, 0] * speed_scale
+        speed = 1.0 if 1.0 < speed else 0.0 if 0.0 > speed else speed  # np.clip(speed, 0.0, 1.0)
+        for i in range(out.shape[1]):
+            tau = speed * (0.5 + 0.5 * tanh_of[0, b, i]) * exp_of[0, b, i]
+            out[b, i, 0] = (evade * tau + keep_away * exp_of[1, b, i]) * tanh_of[1, b, i] - centre_speed * tanh_of[2, b, i]
+            out[b, i, 1] = walk * (1.0 - slow_down * tau)
