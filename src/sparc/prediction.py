@@ -79,12 +79,15 @@ class HistoryBuffer:
 @numba.njit(cache=True, nogil=True)
 def _shift_in(window, z):
     """``window[:, :-1] = window[:, 1:]`` then ``window[:, -1] = float32(z)``, one row at a time:
-    ``(batch, H, F)`` float32, ``z: (batch, F)``."""
-    for b in range(window.shape[0]):
-        for s in range(window.shape[1] - 1):
-            window[b, s] = window[b, s + 1]
-        for c in range(window.shape[2]):
-            window[b, -1, c] = np.float32(z[b, c])
+    ``(batch, H, F)`` float32 (C-contiguous), ``z: (batch, F)``."""
+    features = window.shape[2]
+    rows = window.reshape(window.shape[0], -1)  # each row's window, oldest state first
+    last = rows.shape[1] - features
+    for b in range(rows.shape[0]):
+        for j in range(last):
+            rows[b, j] = rows[b, j + features]
+        for c in range(features):
+            rows[b, last + c] = np.float32(z[b, c])
 
 
 @runtime_checkable
