@@ -110,3 +110,21 @@ def test_compiled_joint_state_and_push_are_numpys():
         buffer.push(z[:, :9])
     with pytest.raises(ShapeError, match=r"y \(\.\.\., N, 2\) with the same leading axes; got \(5, 2\), \(5, 2\) and \(4, 1, 2\)"):
         joint_state(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((4, 1, 2)))
+
+
+@pytest.mark.parametrize("history, horizon", [(1, 1), (3, 1), (5, 15)])
+def test_compiled_horizon_windows_are_the_numpy_formulas(trained, history, horizon):
+    """TrajectoryDataset.horizon_windows (one compiled pass) against its numpy formulas: the float32
+    windows of history_windows and the targets (Y_{t+j} - Y_t) / (j dt), value for value."""
+    from sparc.prediction import history_windows
+
+    part = trained[1]["cal"]
+    windows, targets = part.horizon_windows(history, horizon)
+    starts, y, j = part.steps - horizon + 1, part.trajectories.agent_position, np.arange(1, horizon + 1)
+    want_targets = np.stack([y[:, k:k + starts] for k in j], axis=3)
+    want_targets -= y[:, :starts, :, None, :]
+    want_targets /= j[:, None] * part.dt
+    want_windows = history_windows(part.trajectories.joint_states()[:, :-1], history)[:, :starts].astype(np.float32)
+    assert windows.dtype == np.float32 and windows.shape == want_windows.shape
+    np.testing.assert_array_equal(windows, want_windows)
+    np.testing.assert_array_equal(targets.view(np.uint64), want_targets.view(np.uint64))

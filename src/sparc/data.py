@@ -11,13 +11,13 @@ import io
 import json
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from sparc._io import read_checked, write_checked
 from sparc._validation import check_positive_int
 from sparc.control import ReferenceController
 from sparc.errors import FileFormatError
-from sparc.prediction import history_windows
 from sparc.scenarios import Scenario
 from sparc.simulation import Trajectories, simulate
 
@@ -53,14 +53,13 @@ class TrajectoryDataset:
         horizon = check_positive_int(horizon, "horizon")
         if horizon > self.steps:
             raise ValueError(f"horizon must be <= the trajectories' {self.steps} steps; got {horizon}")
-        z = self.trajectories.joint_states()[:, :-1]
+        history = check_positive_int(history, "history")
+        z, y = self.trajectories.joint_states(), self.trajectories.agent_position
         starts = self.steps - horizon + 1
-        y = self.trajectories.agent_position
-        j = np.arange(1, horizon + 1)
-        targets = np.stack([y[:, k:k + starts] for k in j], axis=3)  # (K, starts, N, k, 2), then in place:
-        targets -= y[:, :starts, :, None, :]
-        targets /= j[:, None] * self.dt
-        return history_windows(z, history)[:, :starts].astype(np.float32), targets
+        windows = np.empty((len(z), starts, history, z.shape[2]), np.float32)
+        targets = np.empty((len(z), starts, y.shape[2], horizon, 2))
+        _horizon_samples(z, y, float(self.dt), windows, targets)
+        return windows, targets
 
     def split(self, sizes: dict[str, int], seed: int = 0) -> dict[str, "TrajectoryDataset"]:
         """Disjoint random subsets of whole trajectories, e.g. ``{"train": 900, "cal": 100}``."""
@@ -127,3 +126,23 @@ def residuals(predictor, dataset: TrajectoryDataset) -> np.ndarray:
     # steps after an episode finished count nothing: a zero error never raises a sup score
     errors[~dataset.trajectories.valid()[:, :t]] = 0.0
     return errors
+
+
+@numba.njit(cache=True, nogil=True)
+def _horizon_samples(z, y, dt, windows, targets):
+    """:meth:`TrajectoryDataset.horizon_windows` into ``windows: (K, S, H, F)`` float32 and ``targets:
+    (K, S, N, k, 2)``, for joint states ``z: (K, T+1, F)`` and agent positions ``y: (K, T+1, N, 2)``:
+    window ``t`` holds ``z[max(t - H + 1 + i, 0)]``, ``i = 0..H-1`` (:func:`sparc.prediction.history_windows`),
+    and ``targets[t, n, j - 1] = (y[t + j, n] - y[t, n]) / (j dt)``, the rounded operations of the
+    numpy formulas; one pass, no float64 copy of the windows."""
+    history, horizon = windows.shape[2], targets.shape[3]
+    for k in range(windows.shape[0]):
+        for t in range(windows.shape[1]):
+            for i in range(history):
+                source = max(t - history + 1 + i, 0)
+                for f in range(windows.shape[3]):
+                    windows[k, t, i, f] = np.float32(z[k, source, f])
+            for n in range(targets.shape[2]):
+                for j in range(1, horizon + 1):
+                    for a in range(2):
+                        targets[k, t, n, j - 1, a] = (y[k, t + j, n, a] - y[k, t, n, a]) / (j * dt)
