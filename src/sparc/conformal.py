@@ -317,10 +317,10 @@ class HorizonCalibrator(ConformalCalibrator):
         ``"horizon_agent"``; every step counts if None)."""
         if self.scales is None:
             raise IncorrectOrderError("Incorrect method order: call fit before conformalize.")
-        e = np.abs(self._check(residuals, "residuals")) / self.scales
+        residuals = self._check(residuals, "residuals")
         if self.score == "horizon":
-            return e.max(axis=(1, 2, 3, 4))
-        k, steps, agents = e.shape[:3]
+            return (np.abs(residuals) / self.scales).max(axis=(1, 2, 3, 4))
+        k, steps, agents = residuals.shape[:3]
         if lengths is None:
             lengths = np.full(k, steps)
         lengths = as_array(lengths, "lengths", shape=(k,))
@@ -330,11 +330,11 @@ class HorizonCalibrator(ConformalCalibrator):
         if self.weighting == "length":  # every live (window, agent) pair
             live = np.arange(steps)[None, :] < windows[:, None]
             self._pooled = (float(steps * agents), k)
-            return e.max(axis=(3, 4))[live].ravel()
+            return (np.abs(residuals) / self.scales).max(axis=(3, 4))[live].ravel()
         rng = np.random.default_rng(self.seed)
         step = rng.integers(windows)
         agent = rng.integers(agents, size=k)
-        return e[np.arange(k), step, agent].max(axis=(1, 2))
+        return (np.abs(residuals[np.arange(k), step, agent]) / self.scales).max(axis=(1, 2))  # the drawn pairs only
 
     def conformalize(self, cal_residuals, lengths=None) -> "HorizonCalibrator":
         """Compute and keep the calibration scores (``lengths`` as in :meth:`score_trajectories`;
