@@ -171,8 +171,10 @@ class _Recorder:
         rec, n = self.trajectories, self.n
         rec.vehicle_position[:, t], rec.vehicle_velocity[:, t] = p[:n], v[:n]
         rec.agent_position[:, t], rec.control[:, t] = y[:n], action.u[:n]
-        if action.region is not None:
-            rec.region_lower[:, t], rec.region_upper[:, t] = action.region.lower[:n], action.region.upper[:n]
+        if action.region is not None:  # the recorded episodes' bounds only, as BoxRegion.lower and upper
+            centre = action.region.centre[:n]
+            half = np.broadcast_to(action.region.half_width, action.region.centre.shape)[:n]
+            rec.region_lower[:, t], rec.region_upper[:, t] = centre - half, centre + half
 
     def hold(self, last: int, p, v, y, u, length) -> None:
         """Steps from ``last`` on repeat the final state (the episodes had all finished)."""
