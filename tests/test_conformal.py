@@ -174,3 +174,11 @@ def test_box_distance_is_numpys_to_the_last_bit():
             np.testing.assert_array_equal(_bits(np.where(np.isnan(a), np.nan, a)), _bits(np.where(np.isnan(b), np.nan, b)))
     with pytest.raises(ShapeError, match=r"points must be \(batch, 2\) or \(batch, N, 2\) for boxes of centre"):
         region.distance(np.zeros((4000, 2, 2)))
+
+
+def test_box_region_refuses_half_widths_that_do_not_fit_its_centres():
+    with pytest.raises(ShapeError, match=r"half_width must broadcast to the shape of centre \(\.\.\., 2\) = "
+                                         r"\(3, 1, 2\); got half_width \(3, 4, 2\)"):
+        BoxRegion(np.zeros((3, 1, 2)), np.ones((3, 4, 2)))
+    with pytest.raises(ShapeError, match=r"centre \(\.\.\., 2\) = \(3, 3\)"):
+        BoxRegion(np.zeros((3, 3)), np.ones(3))

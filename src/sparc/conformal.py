@@ -490,6 +490,13 @@ class BoxRegion:
         self.half_width = np.asarray(half_width, dtype=float)
         if np.any(self.half_width < 0) or np.any(np.isnan(self.half_width)):
             raise ValueError(f"half_width must be >= 0; got {self.half_width}")
+        try:
+            fits = np.broadcast_shapes(self.half_width.shape, self.centre.shape) == self.centre.shape
+        except ValueError:
+            fits = False
+        if not fits or self.centre.ndim < 1 or self.centre.shape[-1] != 2:
+            raise ShapeError(f"half_width must broadcast to the shape of centre (..., 2) = {self.centre.shape}; "
+                             f"got half_width {self.half_width.shape}")
 
     @functools.cached_property
     def lower(self) -> np.ndarray:
