@@ -85,3 +85,63 @@ def test_training_tensors_are_standardised_block_by_block_with_the_same_bits():
         got = _scaled(a, mean, std, rows=64)
     assert got.dtype == torch.float32
     np.testing.assert_array_equal(got.numpy(), expected)
+
+
+def _autograd_training(x, y, config, xv, yv):
+    """``train_mlp``'s recipe as a plain autograd loop: ``loss.backward()`` then Adam, per mini-batch."""
+    from sparc.mlp import _MLP, _scaled, _standardise
+
+    x, t = x.reshape(len(x), -1), y.reshape(len(y), -1)
+    (x_mean, x_std), (t_mean, t_std) = _standardise(x), _standardise(t)
+    xt, tt = _scaled(x, x_mean, x_std), _scaled(t, t_mean, t_std)
+    xv, tv = _scaled(xv.reshape(len(xv), -1), x_mean, x_std), _scaled(yv.reshape(len(yv), -1), t_mean, t_std)
+    with torch.random.fork_rng():
+        torch.manual_seed(config.seed)
+        net = _MLP(x.shape[1], config.hidden, t.shape[1]).train()
+    generator = torch.Generator().manual_seed(config.seed)
+    optim = torch.optim.Adam(net.parameters(), lr=config.lr)
+    sched = torch.optim.lr_scheduler.StepLR(optim, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
+    train_curve, val_curve = [], []
+    for _ in range(config.epochs):
+        order = torch.randperm(len(x), generator=generator)
+        xs, ts = xt[order], tt[order]
+        total = 0.0
+        for i in range(0, len(x), config.batch_size):
+            optim.zero_grad(set_to_none=True)
+            loss = torch.nn.functional.mse_loss(net(xs[i:i + config.batch_size]), ts[i:i + config.batch_size])
+            loss.backward()
+            optim.step()
+            total += loss.item() * len(xs[i:i + config.batch_size])
+        sched.step()
+        train_curve.append(total / len(x))
+        with torch.no_grad():
+            val_curve.append(float(torch.nn.functional.mse_loss(net(xv), tv)))
+    return net.state_dict(), train_curve, val_curve
+
+
+@pytest.mark.parametrize("samples, history, features, agents, hidden, batch, threads", [
+    (1000, 5, 4, 1, (64, 64), 384, 1),  # the paper's network; partial last batch of 232
+    (1000, 5, 4, 1, (64, 64), 384, 2),
+    (600, 5, 22, 9, (64, 64), 256, 2),  # the authors' nine pedestrians: 110 -> 270
+    (300, 3, 6, 2, (17,), 64, 1),
+    (300, 3, 6, 2, (24, 9, 33), 1000, 2),  # one batch, smaller than batch_size
+])
+def test_training_reproduces_autograd_bit_for_bit(samples, history, features, agents, hidden, batch, threads):
+    """The hand-written backward pass gives the weights and losses of ``loss.backward()``, to the bit."""
+    rng = np.random.default_rng(samples + agents)
+    x = rng.normal(size=(samples, history, features)) * rng.uniform(0.1, 3.0, size=features)
+    y = rng.normal(size=(samples, agents, 2)) + x[:, -1:, :1]
+    xv, yv = rng.normal(size=(100, history, features)), rng.normal(size=(100, agents, 2))
+    config = TrainConfig(epochs=3, batch_size=batch, hidden=hidden, lr=3e-3, lr_step_epochs=2)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        model, result = train_mlp(x, y, config, val_inputs=xv, val_targets=yv)
+        weights, train_curve, val_curve = _autograd_training(x, y, config, xv, yv)
+    finally:
+        torch.set_num_threads(before)
+    got = model.network.state_dict()
+    assert got.keys() == weights.keys()
+    assert all(torch.equal(got[k], weights[k]) for k in weights)
+    assert result.train_loss == train_curve
+    assert result.val_loss == val_curve

@@ -135,6 +135,45 @@ def _scaled(a: np.ndarray, mean: np.ndarray, std: np.ndarray, rows: int = 1 << 1
     return torch.from_numpy(out)
 
 
+class _Backprop:
+    """Loss and parameter gradients of an ``_MLP`` on one mini-batch, by hand, into buffers that
+    every step reuses (autograd allocates each intermediate afresh).
+
+    Layers ``h_k = relu(h_{k-1} W_k^T + b_k)`` for ``k = 1..K`` (no ReLU on ``h_K``), ``h_0 = x: (n, D)``,
+    ``W_k: (O_k, O_{k-1})``; loss ``L = mean((h_K - t)^2)`` over the ``n O_K`` entries. Backward:
+    ``g_K = 2 (h_K - t) / (n O_K)``, ``dL/dW_k = g_k^T h_{k-1}``, ``dL/db_k = sum_rows g_k``,
+    ``g_{k-1} = (g_k W_k) [h_{k-1} > 0]``. These are the kernels ``loss.backward()`` runs, with
+    the same operand layouts, so the gradients (and hence the trained weights) are bit-identical.
+    """
+
+    def __init__(self, net: _MLP, batch: int):
+        self.layers = [m for m in net if isinstance(m, nn.Linear)]
+        self.h = [torch.empty(batch, m.out_features) for m in self.layers]  # h_1..h_K
+        self.g = [torch.empty(batch, m.out_features) for m in self.layers]  # g_1..g_K
+        for m in self.layers:
+            m.weight.grad, m.bias.grad = torch.empty_like(m.weight), torch.empty_like(m.bias)
+
+    @torch.no_grad()
+    def __call__(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Write ``dL/dW_k``, ``dL/db_k`` into the parameters' ``.grad``; return ``L`` (0-d)."""
+        n, last = len(x), len(self.layers) - 1
+        h = [x]
+        for k, m in enumerate(self.layers):
+            h.append(torch.addmm(m.bias, h[-1], m.weight.t(), out=self.h[k][:n]))
+            if k < last:
+                torch.relu_(h[-1])
+        loss = nn.functional.mse_loss(h[-1], t)
+        g = torch.sub(h[-1], t, out=self.g[last][:n]).mul_(2 / h[-1].numel())
+        for k in range(last, -1, -1):
+            m = self.layers[k]
+            torch.mm(g.t(), h[k], out=m.weight.grad)
+            torch.sum(g, 0, out=m.bias.grad)
+            if k:
+                g = torch.mm(g, m.weight, out=self.g[k - 1][:n])
+                torch.ops.aten.threshold_backward.grad_input(g, h[k], 0, grad_input=g)
+        return loss
+
+
 def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = TrainConfig(), *,
               val_inputs: np.ndarray | None = None, val_targets: np.ndarray | None = None,
               progress: bool = False) -> tuple[MLPPredictor, TrainResult]:
@@ -163,6 +202,7 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
         model.network = _MLP(history * features, config.hidden, 2 * targets.shape[1])
     net = model.network.train()
     generator = torch.Generator().manual_seed(config.seed)
+    backprop = _Backprop(net, min(config.batch_size, samples))
     optim = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.StepLR(optim, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
     loss_fn = nn.MSELoss()
@@ -180,9 +220,7 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
         total = 0.0
         for i in range(0, samples, config.batch_size):
             xb, tb = xs[i:i + config.batch_size], ts[i:i + config.batch_size]
-            optim.zero_grad(set_to_none=True)
-            loss = loss_fn(net(xb), tb)
-            loss.backward()
+            loss = backprop(xb, tb)
             optim.step()
             total += loss.item() * len(xb)
         sched.step()
