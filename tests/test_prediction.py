@@ -122,7 +122,7 @@ def _autograd_training(x, y, config, xv, yv):
 @pytest.mark.parametrize("samples, history, features, agents, hidden, batch, threads", [
     (1000, 5, 4, 1, (64, 64), 384, 1),  # the paper's network; partial last batch of 232
     (1000, 5, 4, 1, (64, 64), 384, 2),
-    (600, 5, 22, 9, (64, 64), 256, 2),  # the authors' nine pedestrians: 110 -> 270
+    (600, 5, 22, 135, (64, 64), 256, 2),  # the authors' benchmark: 9 pedestrians x 15 steps, 110 -> 270
     (300, 3, 6, 2, (17,), 64, 1),
     (300, 3, 6, 2, (24, 9, 33), 1000, 2),  # one batch, smaller than batch_size
 ])
