@@ -136,8 +136,8 @@ def _scaled(a: np.ndarray, mean: np.ndarray, std: np.ndarray, rows: int = 1 << 1
 
 
 class _Backprop:
-    """Loss and parameter gradients of an ``_MLP`` on one mini-batch, by hand, into buffers that
-    every step reuses (autograd allocates each intermediate afresh).
+    """Forward pass, loss and parameter gradients of an ``_MLP`` by hand, into buffers that every
+    step (and every validation pass) reuses: autograd and ``net(x)`` allocate each intermediate afresh.
 
     Layers ``h_k = relu(h_{k-1} W_k^T + b_k)`` for ``k = 1..K`` (no ReLU on ``h_K``), ``h_0 = x: (n, D)``,
     ``W_k: (O_k, O_{k-1})``; loss ``L = mean((h_K - t)^2)`` over the ``n O_K`` entries. Backward:
@@ -148,20 +148,29 @@ class _Backprop:
 
     def __init__(self, net: _MLP, batch: int):
         self.layers = [m for m in net if isinstance(m, nn.Linear)]
-        self.h = [torch.empty(batch, m.out_features) for m in self.layers]  # h_1..h_K
-        self.g = [torch.empty(batch, m.out_features) for m in self.layers]  # g_1..g_K
+        self.h, self.g = self.buffers(batch), self.buffers(batch)  # h_1..h_K, g_1..g_K
         for m in self.layers:
             m.weight.grad, m.bias.grad = torch.empty_like(m.weight), torch.empty_like(m.bias)
+
+    def buffers(self, rows: int) -> list[torch.Tensor]:
+        """One ``(rows, O_k)`` buffer per layer."""
+        return [torch.empty(rows, m.out_features) for m in self.layers]
+
+    @torch.no_grad()
+    def forward(self, x: torch.Tensor, buffers: list[torch.Tensor]) -> list[torch.Tensor]:
+        """``[x, h_1, ..., h_K]`` with ``h_k`` written into ``buffers[k - 1]``: the kernels of ``net(x)``."""
+        h = [x]
+        for k, m in enumerate(self.layers):
+            h.append(torch.addmm(m.bias, h[-1], m.weight.t(), out=buffers[k][:len(x)]))
+            if k < len(self.layers) - 1:
+                torch.relu_(h[-1])
+        return h
 
     @torch.no_grad()
     def __call__(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Write ``dL/dW_k``, ``dL/db_k`` into the parameters' ``.grad``; return ``L`` (0-d)."""
         n, last = len(x), len(self.layers) - 1
-        h = [x]
-        for k, m in enumerate(self.layers):
-            h.append(torch.addmm(m.bias, h[-1], m.weight.t(), out=self.h[k][:n]))
-            if k < last:
-                torch.relu_(h[-1])
+        h = self.forward(x, self.h)
         loss = nn.functional.mse_loss(h[-1], t)
         g = torch.sub(h[-1], t, out=self.g[last][:n]).mul_(2 / h[-1].numel())
         for k in range(last, -1, -1):
@@ -203,6 +212,7 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
     net = model.network.train()
     generator = torch.Generator().manual_seed(config.seed)
     backprop = _Backprop(net, min(config.batch_size, samples))
+    val_buffers = backprop.buffers(len(xv)) if has_val else None  # reused by every epoch's validation
     optim = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.StepLR(optim, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
     loss_fn = nn.MSELoss()
@@ -226,8 +236,7 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
         sched.step()
         train_curve.append(total / samples)
         if has_val:
-            with torch.no_grad():
-                val_curve.append(float(loss_fn(net(xv), tv)))
+            val_curve.append(float(loss_fn(backprop.forward(xv, val_buffers)[-1], tv)))
     net.eval()
     model.invalidate()
     return model, TrainResult(train_curve, val_curve, time.perf_counter() - start, samples)
