@@ -360,6 +360,8 @@ def bench_qp(cfg: BenchConfig, setup: Setup) -> list[dict]:
     loop_s = {b: [] for b in filters}
     filter_s = {b: [] for b in filters}
     controls, summaries = {}, {}
+    for filt in filters.values():  # warm-up: the first call loads the compiled kernels from numba's cache
+        simulate(sc, setup.controller(filt), episodes=min(n, 100), seed=7, shard_size=max(n, cfg.shard))
     for _ in range(cfg.repeats):
         for b, filt in filters.items():
             timed = _TimedFilter(filt)
