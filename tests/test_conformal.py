@@ -156,12 +156,12 @@ def _bits(a):
 def test_box_distance_is_numpys_to_the_last_bit():
     """The compiled BoxRegion.distance and contains against numpy's formulas, per batch and per box points: inside,
     on the edge, 1 ulp off it, on the axes through the box (where hypot is skipped), infinite and
-    empty boxes, NaN."""
+    empty boxes, NaN, signed zeros against zero bounds (clip's tie: the sign of the gradient)."""
     rng = np.random.default_rng(44)
-    centre = rng.choice([-1.0, 0.0, 2.5], (4000, 3, 2)) + rng.normal(size=(4000, 3, 2)) * (rng.random((4000, 3, 1)) < .5)
+    centre = rng.choice([-1.0, 0.0, -0.0, 2.5], (4000, 3, 2)) + rng.normal(size=(4000, 3, 2)) * (rng.random((4000, 3, 1)) < .5)
     half = rng.choice([0.0, 0.5, 1.0, np.inf], (4000, 3, 2))
     region = BoxRegion(centre, half)
-    for p in (rng.normal(scale=3, size=(4000, 2)), rng.choice([-1.5, -1.0, 0.0, 1.0, 3.5, np.nan], (4000, 3, 2)),
+    for p in (rng.normal(scale=3, size=(4000, 2)), rng.choice([-1.5, -1.0, -0.0, 0.0, 1.0, 3.5, np.nan], (4000, 3, 2)),
               np.nextafter(region.upper, np.inf)):
         d, grad = region.distance(p)
         q = p[:, None, :] if p.ndim == 2 else p

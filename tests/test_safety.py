@@ -411,6 +411,22 @@ def _filter_problem(rng, system, agents, batch=3000):
     return x, u_ref, BoxRegion(centre, half)
 
 
+class _NumpyDistance:
+    """``region`` with the distance of numpy's clip and hypot (commit 9113a85), for
+    ``SafetyFilter._second_order`` (its Hessian is numpy's too)."""
+
+    def __init__(self, region):
+        self.region = region
+
+    def distance(self, p):
+        diff = p[:, None, :] - np.clip(p[:, None, :], self.region.lower, self.region.upper)
+        dist = np.hypot(diff[..., 0], diff[..., 1])
+        return dist, diff / np.where(dist > 0, dist, 1.0)[..., None]
+
+    def distance_hessian(self, p):
+        return self.region.distance_hessian(p)
+
+
 def _numpy_filter(filt, x, u_ref, region):
     """SafetyFilter.__call__ as numpy code (commit 9113a85): the barrier by np.hypot and einsum, the
     fault test on row sums, the answer by np.where; today's solvers (tested on their own above)."""
@@ -419,11 +435,10 @@ def _numpy_filter(filt, x, u_ref, region):
     system, lo, hi = filt.system, filt.system.u_min, filt.system.u_max
     with np.errstate(all="ignore"):
         if filt.relative_degree == 2:
-            h, A, b = filt._second_order(x, region)
+            h, A, b = filt._second_order(x, _NumpyDistance(region))
         else:
-            diff = system.position(x)[:, None, :] - np.clip(system.position(x)[:, None, :], region.lower, region.upper)
-            dist = np.hypot(diff[..., 0], diff[..., 1])
-            grad = np.einsum("bnp,bpx->bnx", diff / np.where(dist > 0, dist, 1.0)[..., None], system.position_jacobian(x))
+            dist, n = _NumpyDistance(region).distance(system.position(x))
+            grad = np.einsum("bnp,bpx->bnx", n, system.position_jacobian(x))
             h = dist - filt.d_safe
             A = np.einsum("bkn,bnm->bkm", grad, system.g(x))
             b = -filt.gamma * h - np.einsum("bkn,bn->bk", grad, system.f(x))
@@ -475,6 +490,19 @@ def test_a_finite_row_whose_sum_overflows_is_solved_not_a_fault():
     out = filt(np.zeros((3, 1)), np.full((3, 1), 10.0), BoxRegion(np.zeros((3, 2, 2)), np.ones(2)))
     assert not out.fault.any() and out.feasible.all() and not out.active.any()
     np.testing.assert_array_equal(out.u, 10.0)
+
+
+def test_input_bounds_of_different_shapes_are_refused():
+    """The kernels read u_min and u_max input by input: both must be (m,)."""
+    class Lopsided(DoubleIntegrator2D):
+        @property
+        def u_max(self):
+            return np.array([1.0])
+
+    for make in (lambda s: SafetyFilter(system=s, d_safe=1.0), lambda s: PathFilter(system=s, d_safe=1.0)):
+        with pytest.raises(ShapeError, match=re.escape("Lopsided's u_min and u_max must both have shape (m,); got "
+                                                       "(2,) and (1,)")):
+            make(Lopsided())
 
 
 def test_a_barrier_or_system_of_the_wrong_shape_is_refused_before_the_kernels():

@@ -435,6 +435,29 @@ def test_compiled_tally_counts_motion_as_numpy():
     np.testing.assert_array_equal(*bits)
     assert np.isnan(speed_sum).any() and np.isfinite(speed_sum).any()
     np.testing.assert_array_equal(tally.live_steps, live_steps)
+    with pytest.raises(ShapeError, match=re.escape("a tally of 5000 episodes needs live (5000,), velocity (5000, 2) "
+                                                   "and collided (5000, N); got (5000,), (5000, 1) and (5000, 3)")):
+        tally.step(40, live, velocity[:, :1], collided, np.zeros((batch, agents, 2)), Action(u=np.zeros((batch, 1))))
+
+
+def test_trajectories_of_disagreeing_shapes_are_refused():
+    """The compiled readers (training windows, joint states) index without bounds checks: every
+    array's shape must agree with the others', on construction and so on loading."""
+    from sparc.simulation import Trajectories
+
+    k, t, n = 2, 4, 1
+    arrays = dict(vehicle_position=np.zeros((k, t + 1, 2)), vehicle_velocity=np.zeros((k, t + 1, 2)),
+                  agent_position=np.zeros((k, t + 1, n, 2)), control=np.zeros((k, t, 1)),
+                  region_lower=np.zeros((k, t, n, 2)), region_upper=np.zeros((k, t, n, 2)), length=np.full(k, t))
+    Trajectories(**arrays)
+    short = dict(arrays, vehicle_position=np.zeros((k, t, 2)), agent_position=np.zeros((k, t, n, 2)))
+    with pytest.raises(ShapeError, match=re.escape("trajectories of K = 2 episodes, T = 4 steps and N = 1 agents need "
+                                                   "vehicle_position (2, 5, 2), agent_position (2, 5, 1, 2); got "
+                                                   "vehicle_position (2, 4, 2), agent_position (2, 4, 1, 2)")):
+        Trajectories(**short)
+    with pytest.raises(ShapeError, match=re.escape("need control (K, T, m) and agent_position (K, T+1, N, 2); got "
+                                                   "(2, 4) and (2, 5, 1, 2)")):
+        Trajectories(**dict(arrays, control=np.zeros((k, t))))
 
 
 def test_compiled_pedestrian_mean_is_the_numpy_formula():

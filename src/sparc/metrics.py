@@ -10,6 +10,8 @@ import numba
 import numpy as np
 from scipy.stats import binomtest
 
+from sparc.errors import ShapeError
+
 if TYPE_CHECKING:
     from sparc.control import Action
     from sparc.simulation import SimulationResult
@@ -94,9 +96,13 @@ class EpisodeTally:
              action: "Action", rows: np.ndarray | None = None) -> None:
         """``rows``: the episodes the action's region, filter and horizon region cover (sorted
         indices, every live one among them; None: all)."""
-        new = np.empty(len(live), bool)
-        _count_motion(t, live, np.asarray(velocity, dtype=float), collided, self.stopped_speed, self.collision_step,
-                      self.stopped, self.speed_sum, self.live_steps, new)
+        batch, velocity = len(self.collision_step), np.asarray(velocity, dtype=float)
+        if np.shape(live) != (batch,) or velocity.shape != (batch, 2) or np.ndim(collided) != 2 or len(collided) != batch:
+            raise ShapeError(f"a tally of {batch} episodes needs live ({batch},), velocity ({batch}, 2) and collided "
+                             f"({batch}, N); got {np.shape(live)}, {velocity.shape} and {np.shape(collided)}")
+        new = np.empty(batch, bool)
+        _count_motion(t, live, velocity, collided, self.stopped_speed, self.collision_step, self.stopped,
+                      self.speed_sum, self.live_steps, new)
         sel = slice(None) if rows is None else rows
         live_sel = live[sel]
         first = np.flatnonzero(new[sel])  # new collisions, as positions in sel

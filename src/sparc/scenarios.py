@@ -97,7 +97,8 @@ def segment_distance(p0: np.ndarray, p1: np.ndarray, y0: np.ndarray, y1: np.ndar
     """Smallest distance between two points moving linearly over one step.
 
     ``min_{s in [0, 1]} ||(p0 + s (p1 - p0)) - (y0 + s (y1 - y0))||`` for vehicle positions
-    ``p0, p1: (batch, 2)`` and agent positions ``y0, y1: (batch, N, 2)``; returns ``(batch, N)``.
+    ``p0, p1: (batch, 2)`` and agent positions ``y0, y1: (batch, N, 2)``; returns ``(batch, N)`` in
+    float64 (other inputs are converted).
     Checking the whole step, not only its ends, catches a fast vehicle passing through the
     collision circle between two samples. Compiled (:func:`_segment_distances`).
     """

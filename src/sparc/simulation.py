@@ -16,6 +16,7 @@ import numpy as np
 
 from sparc._validation import check_positive_int
 from sparc.control import Controller
+from sparc.errors import ShapeError
 from sparc.metrics import EpisodeSummary, EpisodeTally
 from sparc.prediction import joint_state
 from sparc.runtime import Runtime
@@ -44,6 +45,22 @@ class Trajectories:
     region_lower: np.ndarray
     region_upper: np.ndarray
     length: np.ndarray
+
+    def __post_init__(self):
+        """Every array's shape must agree with the others' (compiled readers index without bounds checks)."""
+        if np.ndim(self.control) != 3 or np.ndim(self.agent_position) != 4:
+            raise ShapeError(f"trajectories need control (K, T, m) and agent_position (K, T+1, N, 2); got "
+                             f"{np.shape(self.control)} and {np.shape(self.agent_position)}")
+        (k, t, _), n = np.shape(self.control), np.shape(self.agent_position)[2]
+        expected = {"vehicle_position": (k, t + 1, 2), "vehicle_velocity": (k, t + 1, 2),
+                    "agent_position": (k, t + 1, n, 2), "region_lower": (k, t, n, 2), "region_upper": (k, t, n, 2),
+                    "length": (k,)}
+        wrong = {name: np.shape(getattr(self, name)) for name, shape in expected.items()
+                 if np.shape(getattr(self, name)) != shape}
+        if wrong:
+            raise ShapeError(f"trajectories of K = {k} episodes, T = {t} steps and N = {n} agents need "
+                             + ", ".join(f"{name} {expected[name]}" for name in wrong) + "; got "
+                             + ", ".join(f"{name} {shape}" for name, shape in wrong.items()))
 
     def valid(self) -> np.ndarray:
         """Steps before each episode finished: ``(K, T)`` bool."""

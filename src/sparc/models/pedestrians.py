@@ -77,7 +77,8 @@ class CoupledGaussianPedestrian(AgentModel):
         self._sigma = np.asarray(self.config.sigma, dtype=float)
 
     def mean_velocity(self, vehicle_position, vehicle_velocity, y):
-        """``phi(X, Y)``: ``(batch, 2), (batch, 2), (batch, N, 2) -> (batch, N, 2)``.
+        """``phi(X, Y)``: ``(batch, 2), (batch, 2), (batch, N, 2) -> (batch, N, 2)``, in float64
+        (other inputs are converted).
 
         Two compiled passes (:func:`_threat_arguments`, :func:`_mean_from`) around numpy's ``tanh``
         and ``exp`` on one buffer each (numpy's vectorised versions; libm's, which a compiled loop
@@ -119,7 +120,8 @@ def _threat_arguments(p, y, sigmoid_scale, reach_scale, near_scale, centre, edge
             gap, rel_y = y[b, i, 0] - p[b, 0], y[b, i, 1] - p[b, 1]
             e = (y[b, i, 0] - centre) * edge_scale
             tanh_of[0, b, i], tanh_of[1, b, i], tanh_of[2, b, i] = sigmoid_scale * gap, gap, e * e * e
-            ahead = gap if gap >= 0.0 or math.isnan(gap) else 0.0  # np.maximum(g, 0.0)
+            # np.maximum(g, 0.0), but -0.0 where g is -0.0 (numpy: 0.0): exp(-0.0 s) = exp(0.0 s) = 1
+            ahead = gap if gap >= 0.0 or math.isnan(gap) else 0.0
             exp_of[0, b, i], exp_of[1, b, i] = ahead * reach_scale, math.hypot(gap, rel_y) * near_scale
 
 
