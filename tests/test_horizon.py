@@ -257,3 +257,50 @@ def test_authors_benchmark_bad_alphas(tmp_path, capsys):
 
     assert main(["benchmark", "authors", "--alphas", "0.15,x", "--out", str(tmp_path)]) == 2
     assert "--alphas must be comma-separated numbers such as 0.15,0.5; got '0.15,x'" in capsys.readouterr().err
+
+
+def test_authors_benchmark_fits_beside_evaluation_with_the_same_results(tmp_path, monkeypatch):
+    """On a pool, each count's fit runs in a background thread while the count before it is
+    evaluated: every result equals the one-after-the-other run's (timings apart), and a fit
+    that fails reaches the caller with its own error."""
+    import json
+
+    from sparc.cli import main
+    from sparc.studies import paper
+
+    args = ["benchmark", "authors", "--pedestrians", "1,2", "--episodes", "40", "--train-trajectories", "30",
+            "--epochs", "1", "--horizon", "3", "--alphas", "0.5", "--open-loop-episodes", "0",
+            "--closed-loop-trajectories", "20", "--quiet", "--no-figures"]
+    docs = {}
+    for workers in ("1", "2"):
+        assert main([*args, "--workers", workers, "--out", str(tmp_path / workers)]) == 0
+        docs[workers] = json.loads((tmp_path / workers / "authors.json").read_text())
+    for n in ("1", "2"):
+        serial, pooled = (docs[w]["studies"][n] for w in ("1", "2"))
+        assert serial["controllers"] == pooled["controllers"] and serial["closed_loop"] == pooled["closed_loop"]
+        assert set(serial["timings_s"]) == set(pooled["timings_s"])
+
+    fit = paper._fit
+
+    def failing_fit(config, executor):
+        if config.scenario.pedestrians == 2:
+            raise RuntimeError("the second fit fails")
+        return fit(config, executor)
+
+    monkeypatch.setattr(paper, "_fit", failing_fit)
+    with pytest.raises(RuntimeError, match="the second fit fails"):
+        paper.run_authors(paper.PaperStudyConfig.default(episodes=40, train_trajectories=30, val_trajectories=5,
+                                                         cal_trajectories=20, horizon=3, alphas=(0.5,),
+                                                         train=paper.TrainConfig(epochs=1), figures=False),
+                          counts=(1, 2), closed_loop=False, executor=_Serial())
+
+
+class _Serial:
+    """An executor that runs each task at once, in the calling thread."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        from concurrent.futures import Future
+
+        future = Future()
+        future.set_result(fn(*args, **kwargs))
+        return future

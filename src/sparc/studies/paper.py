@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -337,11 +338,22 @@ def run(config: PaperStudyConfig = PaperStudyConfig(), out: str | Path | None = 
     command continues where it stopped and gives the same results.
     """
     out = Path(out) if out is not None else None
+    return _study(config, _fitted(config, out, executor), out, executor)
+
+
+def _fitted(config: PaperStudyConfig, out: Path | None, executor) -> FittedSPARC:
+    """The fit of ``config``: an earlier run's from ``out`` (:func:`_load_fitted`), else a new one
+    (saved to ``out``)."""
     fitted = _load_fitted(config, out) if out is not None else None
     if fitted is None:
         fitted = _fit(config, executor)
         if out is not None:
             _save_fitted(config, out, fitted)
+    return fitted
+
+
+def _study(config: PaperStudyConfig, fitted: FittedSPARC, out: Path | None, executor) -> StudyResult:
+    """Evaluate every controller of ``config`` with ``fitted`` (``run`` after its fit)."""
     training = fitted.training
     fitted.closed_loop = {}  # recomputed for this study's filters and closed-loop config
     study = _evaluate(config, fitted.predictor, fitted.calibrators, dict(fitted.timings), out, executor, fitted)
@@ -351,6 +363,39 @@ def run(config: PaperStudyConfig = PaperStudyConfig(), out: str | Path | None = 
     if out is not None:
         write_results(out / "results.json", study.results)
     return study
+
+
+def _run_each(configs: dict, outs: dict, executor) -> dict:
+    """``{key: run(configs[key], outs[key])}`` in order. With an ``executor``, each fit
+    (collection, training, calibration) is made in a background thread while the study before it
+    is evaluated: training runs in this process and would leave the executor's workers idle,
+    evaluation runs on them. The results are those of one ``run`` after the other (every stage
+    draws from its own seeds); the stages' times in ``timings_s`` then overlap."""
+    if executor is None or not configs:
+        return {key: run(config, outs[key]) for key, config in configs.items()}
+    keys, studies = list(configs), {}
+    pending = _in_background(_fitted, configs[keys[0]], outs[keys[0]], executor)
+    for key, after in zip(keys, keys[1:] + [None]):
+        fitted = pending.result()
+        if after is not None:
+            pending = _in_background(_fitted, configs[after], outs[after], executor)
+        studies[key] = _study(configs[key], fitted, outs[key], executor)
+    return studies
+
+
+def _in_background(fn, *args) -> Future:
+    """``fn(*args)`` in a new daemon thread (one that does not hold up the interpreter's exit when
+    the main thread fails), as a future."""
+    future = Future()
+
+    def target():
+        try:
+            future.set_result(fn(*args))
+        except BaseException as exc:  # handed to the caller by future.result()
+            future.set_exception(exc)
+
+    threading.Thread(target=target, name="sparc-fit", daemon=True).start()
+    return future
 
 
 def _fit(config: PaperStudyConfig, executor) -> FittedSPARC:
@@ -411,12 +456,9 @@ def run_pedestrians(config: PaperStudyConfig, counts=(1, 3, 9), out: str | Path 
     from sparc.studies.report import write_pedestrian_table
 
     out = Path(out) if out is not None else None
-    studies = {}
-    for n in counts:
-        check_positive_int(n, "pedestrian count")
-        sub = config.replace(scenario=dataclasses.replace(config.scenario, pedestrians=n), figures=False)
-        log.info("study with %d pedestrians", n)
-        studies[n] = run(sub, out=None if out is None else out / f"pedestrians_{n}", executor=executor)
+    subs = {check_positive_int(n, "pedestrian count"): config.replace(
+        scenario=dataclasses.replace(config.scenario, pedestrians=n), figures=False) for n in counts}
+    studies = _run_each(subs, {n: None if out is None else out / f"pedestrians_{n}" for n in subs}, executor)
     doc = {"counts": list(counts), "episodes": config.episodes,
            "studies": {str(n): {"controllers": st.results["controllers"], "timings_s": st.results["timings_s"],
                                 "closed_loop": st.results["closed_loop"]}
@@ -480,15 +522,13 @@ def run_authors(config: PaperStudyConfig, counts=(1, 3, 5, 7, 9), out: str | Pat
     template = config.scenario if isinstance(config.scenario, AuthorsScenario) else AuthorsScenario()
     prefix = authors_prefix(template.pedestrian_model)
     out = Path(out) if out is not None else None
-    studies = {}
+    subs = {}
     for n in counts:
-        check_positive_int(n, "pedestrian count")
-        scenario = dataclasses.replace(template, pedestrians=n)
+        scenario = dataclasses.replace(template, pedestrians=check_positive_int(n, "pedestrian count"))
         collection = dataclasses.replace(scenario, reference_speed=None, reference_profile=collection_profile)
-        sub = config.replace(scenario=scenario, collection=collection,
-                             figures=False)
-        log.info("authors' benchmark with %d pedestrians (%s model)", n, template.pedestrian_model)
-        studies[n] = run(sub, out=None if out is None else out / f"{prefix}_{n}", executor=executor)
+        subs[n] = config.replace(scenario=scenario, collection=collection, figures=False)
+    log.info("authors' benchmark with %s pedestrians (%s model)", list(subs), template.pedestrian_model)
+    studies = _run_each(subs, {n: None if out is None else out / f"{prefix}_{n}" for n in subs}, executor)
     doc = {"counts": list(counts), "episodes": config.episodes, "pedestrian_model": template.pedestrian_model,
            "authors_table": {str(k): v for k, v in AUTHORS_TABLE.items()},
            "studies": {str(n): {"controllers": st.results["controllers"], "timings_s": st.results["timings_s"],
