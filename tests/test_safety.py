@@ -500,8 +500,8 @@ def test_input_bounds_of_different_shapes_are_refused():
             return np.array([1.0])
 
     for make in (lambda s: SafetyFilter(system=s, d_safe=1.0), lambda s: PathFilter(system=s, d_safe=1.0)):
-        with pytest.raises(ShapeError, match=re.escape("Lopsided's u_min and u_max must both have shape (m,); got "
-                                                       "(2,) and (1,)")):
+        with pytest.raises(ShapeError, match=re.escape("Lopsided.u_min and u_max must have the same shape (m,) with "
+                                                       "m >= 1; got (2,) and (1,)")):
             make(Lopsided())
 
 

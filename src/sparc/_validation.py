@@ -14,7 +14,7 @@ import numpy as np
 
 from sparc.errors import ShapeError
 
-__all__ = ["as_array", "check_alpha", "check_positive_int", "check_choice"]
+__all__ = ["as_array", "check_alpha", "check_positive_int", "check_choice", "check_bounds"]
 
 
 def as_array(value, name: str, *, ndim: int | None = None, shape: tuple | None = None,
@@ -36,6 +36,16 @@ def as_array(value, name: str, *, ndim: int | None = None, shape: tuple | None =
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         raise ValueError(f"{name} must be finite; got {bad} NaN or infinite entries")
     return arr
+
+
+def check_bounds(system) -> tuple[np.ndarray, np.ndarray]:
+    """``system.u_min, system.u_max`` as float arrays, both of shape ``(m,)`` with ``m >= 1`` (the
+    compiled filters read them input by input, without bounds checks)."""
+    u_min, u_max = np.asarray(system.u_min, dtype=float), np.asarray(system.u_max, dtype=float)
+    if u_min.ndim != 1 or u_min.shape[0] < 1 or u_max.shape != u_min.shape:
+        raise ShapeError(f"{type(system).__name__}.u_min and u_max must have the same shape (m,) with m >= 1; got "
+                         f"{u_min.shape} and {u_max.shape}")
+    return u_min, u_max
 
 
 def check_alpha(alpha, name: str = "alpha") -> float:

@@ -17,7 +17,7 @@ import json
 
 import numpy as np
 
-from sparc._validation import as_array
+from sparc._validation import as_array, check_bounds
 from sparc.errors import ConformanceError, ShapeError
 
 __all__ = ["check_system", "check_agent", "check_predictor"]
@@ -104,11 +104,7 @@ def check_system(system, *, states=None, batch: int = 8, seed: int = 0) -> None:
     n = system.state_dim
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise TypeError(f"{label}.state_dim must be an integer >= 1; got {n!r}")
-    u_min = np.asarray(system.u_min, dtype=float)
-    u_max = np.asarray(system.u_max, dtype=float)
-    if u_min.ndim != 1 or u_min.shape[0] < 1 or u_max.shape != u_min.shape:
-        raise ShapeError(f"{label}.u_min and u_max must have the same shape (m,) with m >= 1; got "
-                         f"{u_min.shape} and {u_max.shape}")
+    u_min, u_max = check_bounds(system)
     m = u_min.shape[0]
     if system.input_dim != m:
         raise ConformanceError(f"{label}.input_dim must be len(u_min) = {m}; got {system.input_dim!r}")

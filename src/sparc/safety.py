@@ -21,7 +21,7 @@ import numba
 import numpy as np
 
 from sparc._numerics import clip, norm2d
-from sparc._validation import check_choice, check_positive
+from sparc._validation import check_bounds, check_choice, check_positive
 from sparc.conformal import BoxRegion, box_distance
 from sparc.errors import ShapeError
 from sparc.systems import ControlAffineSystem
@@ -307,13 +307,6 @@ def _changed(u, u_ref, lower, upper) -> np.ndarray:
     return np.abs(u - np.clip(u_ref, lower, upper)) > FEASIBILITY_TOLERANCE * (1.0 + np.abs(u))
 
 
-def _check_bounds(system: ControlAffineSystem) -> None:
-    """``u_min`` and ``u_max`` must both be ``(m,)``: the kernels read them input by input."""
-    lower, upper = np.shape(system.u_min), np.shape(system.u_max)
-    if len(lower) != 1 or upper != lower:
-        raise ShapeError(f"{type(system).__name__}'s u_min and u_max must both have shape (m,); got {lower} and {upper}")
-
-
 def _filter_inputs(system: ControlAffineSystem, x, u_ref, region: BoxRegion) -> tuple[np.ndarray, np.ndarray]:
     """``x: (batch, n)`` and ``u_ref: (batch, m)`` as float arrays whose batch is the region's;
     non-finite entries are allowed (they are faults, answered with the fallback control)."""
@@ -374,7 +367,7 @@ class SafetyFilter:
         check_positive(self.gamma2, "gamma2")
         check_choice(self.backend, "backend", ("auto", "exact", "daqp"))
         check_choice(self.relative_degree, "relative_degree", (1, 2))
-        _check_bounds(self.system)
+        check_bounds(self.system)
         if self.barrier is not None:
             if self.relative_degree != 1:
                 raise ValueError("a user barrier needs relative_degree=1 (the second-order constraint needs the "
@@ -773,7 +766,7 @@ class PathFilter:
 
     def __post_init__(self):
         check_positive(self.d_safe, "d_safe", allow_zero=True)
-        _check_bounds(self.system)
+        check_bounds(self.system)
         if self.system.input_dim != 1:
             raise ValueError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
                              f"input_dim={self.system.input_dim}")
