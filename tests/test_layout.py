@@ -1,6 +1,7 @@
 """The package's shape: the core never imports the paper's models or the studies, no module uses
-another's private names (the shared ``_io``, ``_validation`` and ``_numerics`` excepted), and PyTorch is
-imported only where the MLP is."""
+another's private names (the shared ``_io``, ``_validation``, ``_numerics`` and ``_compiled`` excepted),
+every compiled kernel goes through ``sparc._compiled.kernel``, and PyTorch is imported only where the
+MLP is."""
 
 import ast
 import re
@@ -11,7 +12,7 @@ from pathlib import Path
 import pytest
 
 PKG = Path(__file__).parents[1] / "src" / "sparc"
-SHARED_PRIVATE = {"sparc._io", "sparc._validation", "sparc._numerics"}
+SHARED_PRIVATE = {"sparc._io", "sparc._validation", "sparc._numerics", "sparc._compiled"}
 TORCH_MODULES = {"sparc.mlp", "sparc.coupled"}  # the networks
 TRAINS = {"sparc.pipeline"}  # fits an MLP, so it loads PyTorch through sparc.mlp
 ENTRY_POINTS = {"sparc.cli"}  # the command line dispatches to the studies
@@ -48,6 +49,14 @@ def test_core_never_imports_models_or_studies(module):
     bad += [f"sparc.{n}" for m, names in _imports(module, MODULES[module]) if m == "sparc"
             for n in names if n in ("models", "studies")]
     assert not bad, f"{module} imports {bad}"
+
+
+@pytest.mark.parametrize("module", sorted(set(MODULES) - {"sparc._compiled"}))
+def test_kernels_are_compiled_through_the_package_stamped_cache(module):
+    """numba's own ``njit(cache=True)`` would keep a kernel compiled with an older copy of a kernel
+    it calls from another module (see :mod:`sparc._compiled`)."""
+    assert "numba" not in {m.partition(".")[0] for m, _ in _imports(module, MODULES[module])}, (
+        f"{module} imports numba: use sparc._compiled.kernel")
 
 
 @pytest.mark.parametrize("module", sorted(MODULES))

@@ -1,24 +1,23 @@
 """Compiled scalar arithmetic that several kernels share (float64 arguments).
 
-A kernel compiled with ``cache=True`` keeps its own copy of what it calls from here in numba's
-cache, which only an edit of the kernel's own file invalidates: after editing this file (or
-:func:`sparc.conformal.box_distance`, which ``safety.py`` calls), clear ``src/sparc/__pycache__``
-and ``src/sparc/models/__pycache__``, or the kernels keep running the old code.
+The kernels calling these compile them in; :func:`sparc._compiled.kernel` stamps every cached
+kernel with a digest of the package's sources, so an edit here recompiles them too.
 """
 
 from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from sparc._compiled import kernel
 
 __all__ = ["clip", "norm2d"]
 
 _SQUARE_MIN = 2.0 ** -1000  # below it a sum of squares loses bits (binary64 subnormals start at 2^-1022)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def norm2d(x, y):
     """``|(x, y)|``: ``|x|`` or ``|y|`` where the other is 0 (exactly; NaN and infinities alike), else
     ``sqrt(x^2 + y^2)``, within 3 ulp of ``math.hypot`` at a fifth of its cost, or ``hypot`` itself
@@ -31,7 +30,7 @@ def norm2d(x, y):
     return math.sqrt(square) if _SQUARE_MIN <= square < np.inf else math.hypot(x, y)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def clip(x, lower, upper):
     """``np.clip(x, lower, upper)`` of one float against bound arrays, ``minimum(maximum(x, lower),
     upper)``: a NaN anywhere propagates, and on a tie (``0.0`` against ``-0.0``) the bound."""

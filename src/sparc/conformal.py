@@ -20,9 +20,9 @@ from __future__ import annotations
 import functools
 import math
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._numerics import clip
 from sparc._validation import as_array, check_alpha, check_choice, check_positive_int
 from sparc.errors import IncorrectOrderError, ShapeError
@@ -411,7 +411,7 @@ def horizon_boxes(position: np.ndarray, velocity: np.ndarray, dt: float, radius:
     return BoxRegion(centre, steps * radius)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _horizon_centres(y, velocity, steps, centre):
     """``centre[r, 2 j + a] = y[r, a] + steps[2 j + a] velocity[r, 2 j + a]``: each agent ``r`` of the
     batch a row, its ``k`` boxes' coordinates flat: ``(batch N, 2), (batch N, 2 k), (2 k,) -> (batch N, 2 k)``
@@ -421,7 +421,7 @@ def _horizon_centres(y, velocity, steps, centre):
             centre[r, c] = y[r, c % 2] + steps[c] * velocity[r, c]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def box_distance(px, py, cx, cy, hx, hy):
     """``(d, n_x, n_y)``: the distance from ``(px, py)`` to the box ``[c - h, c + h]`` and its
     gradient, as numpy computes :meth:`BoxRegion.distance`, to the last bit (the sign of a NaN
@@ -435,7 +435,7 @@ def box_distance(px, py, cx, cy, hx, hy):
     return d, dx / scale, dy / scale
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _box_distances(p, centre, half, d, grad):
     """:func:`box_distance` of ``p: (batch, N or 1, 2)`` to each box ``centre, half: (batch, N, 2)``,
     into ``d: (batch, N)`` and ``grad: (batch, N, 2)``."""
@@ -446,7 +446,7 @@ def _box_distances(p, centre, half, d, grad):
                                                                  centre[b, i, 1], half[b, i, 0], half[b, i, 1])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _contains(p, centre, half, out):
     """``out[b, i]``: ``centre - half <= p <= centre + half`` in both coordinates, for points ``p:
     (batch, N or 1, 2)`` and boxes ``centre, half: (batch, N, 2)``."""
@@ -459,7 +459,7 @@ def _contains(p, centre, half, out):
                 out[b, i] = out[b, i] and c - h <= q <= c + h
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _contains_ring(points, centre, half, start, out):
     """``out[b, i] = all_j (centre - half <= points[:, :, (start + j) % k] <= centre + half)[b, i, j]``."""
     k = centre.shape[2]

@@ -11,9 +11,9 @@ import io
 import json
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._io import read_checked, write_checked
 from sparc._validation import check_positive_int
 from sparc.control import ReferenceController
@@ -128,7 +128,7 @@ def residuals(predictor, dataset: TrajectoryDataset) -> np.ndarray:
     return errors
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _horizon_samples(z, y, dt, windows, targets):
     """:meth:`TrajectoryDataset.horizon_windows` into ``windows: (K, S, H, F)`` float32 and ``targets:
     (K, S, N, k, 2)``, for joint states ``z: (K, T+1, F)`` and agent positions ``y: (K, T+1, N, 2)``:

@@ -6,10 +6,10 @@ import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
-import numba
 import numpy as np
 from scipy.stats import binomtest
 
+from sparc._compiled import kernel
 from sparc.errors import ShapeError
 
 if TYPE_CHECKING:
@@ -141,7 +141,7 @@ class EpisodeTally:
                               self.live_steps, self.horizon_steps, self.horizon_covered, self.horizon_agent_covered)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _count_motion(t, live, velocity, collided, stopped_speed, collision_step, stopped, speed_sum, live_steps, new):
     """The first step of :meth:`EpisodeTally.step`, row by row: ``speed = sqrt(0 + v_x^2 + v_y^2)``
     (as numpy's einsum and sqrt), ``new``: a first collision of a live episode (any of ``collided:

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._validation import check_positive_int
 from sparc.errors import ShapeError
 
@@ -33,7 +33,7 @@ def joint_state(vehicle_position: np.ndarray, vehicle_velocity: np.ndarray, y: n
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _joint_rows(p, v, y, out):
     """``out[r] = (p[r], v[r], y[r])``: ``(R, 2), (R, 2), (R, 2N) -> (R, 4 + 2N)`` (one pass;
     ``np.concatenate`` copies each part with inner loops of length 2)."""
@@ -76,7 +76,7 @@ class HistoryBuffer:
         return self.window
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _shift_in(window, z):
     """``window[:, :-1] = window[:, 1:]`` then ``window[:, -1] = float32(z)``, one row at a time:
     ``(batch, H, F)`` float32 (C-contiguous), ``z: (batch, F)``."""

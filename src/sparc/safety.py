@@ -17,9 +17,9 @@ import math
 from dataclasses import dataclass
 from typing import Callable, NamedTuple
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._numerics import clip, norm2d
 from sparc._validation import check_bounds, check_choice, check_positive
 from sparc.conformal import BoxRegion, box_distance
@@ -51,7 +51,7 @@ def region_barrier(system: ControlAffineSystem, x: np.ndarray, region: BoxRegion
     return BarrierValue(h, grad)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _region_rows(p, jac, centre, half, d_safe, h, grad):
     """:func:`region_barrier` into ``h: (batch, N)`` and ``grad: (batch, N, n)``: ``h = d - d_safe``
     and ``grad = n_0 J_0 + n_1 J_1`` (from 0.0, as numpy's einsum) for the distance ``d`` and its
@@ -144,7 +144,7 @@ def _single_constraint(u_ref, a, b, u_min, u_max):
     return QPSolution(u=u, feasible=feasible, active=active, multiplier=2.0 * lam[:, None])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _clip(x, lower, upper):
     """``np.clip`` of one float with bounds given once for all rows: a NaN propagates, and on a tie
     (``0.0`` against ``-0.0``) ``x`` is kept, as numpy does for such bounds (for bound arrays:
@@ -153,7 +153,7 @@ def _clip(x, lower, upper):
     return upper if upper < x or math.isnan(upper) else x
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+@kernel(error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
 def _single_scalar(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
     """:func:`verified` of :func:`_single_constraint` for one input (``m = 1``), row by row with the
     same rounded operations: ``u_ref, a, b`` and the outputs ``(batch,)``. The two breakpoints are
@@ -186,7 +186,7 @@ def _single_scalar(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
         u[i], feasible[i], multiplier[i] = ui if ok else u0, ok, 2.0 * lam
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+@kernel(error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
 def _scalar_input(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
     """Several constraints ``a_k u >= b_k`` on one input, :func:`verified`, row by row: each bounds
     ``u`` from one side (``u >= b_k / a_k`` where ``a_k > 0``, ``u <= b_k / a_k`` where ``a_k < 0``,
@@ -441,7 +441,7 @@ class SafetyFilter:
         return FilterResult(u=u, h=h, active=active, feasible=ok, fault=fault)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _lie_rows(h, grad, f, g, gamma, A, b):
     """The CBF constraints ``A u >= b`` of a relative-degree-1 barrier: ``A = Lg h = grad g:
     (batch, K, m)`` and ``b = -gamma h - Lf h = -gamma h - grad f: (batch, K)``, from ``h: (batch,
@@ -461,7 +461,7 @@ def _lie_rows(h, grad, f, g, gamma, A, b):
                 A[i, k, c] = lg
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _sound_rows(A, b, u_ref, fault, u_sound):
     """``fault[i]``: an entry of ``A[i]: (K, m)``, ``b[i]: (K,)`` or ``u_ref[i]: (m,)`` is not
     finite; there ``A[i]``, ``b[i]`` (in place) and ``u_sound[i]`` are 0, elsewhere ``u_sound[i] =
@@ -484,7 +484,7 @@ def _sound_rows(A, b, u_ref, fault, u_sound):
             A[i], b[i], u_sound[i] = 0.0, 0.0, 0.0
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _applied(u_qp, ok, fallback, u_ref, lower, upper, u, active):
     """``u = u_qp`` where ``ok``, else ``fallback`` (all ``(batch, m)``), and ``active``: not ``ok``,
     or some ``|u - clip(u_ref)| > tol (1 + |u|)`` (:func:`_changed`)."""
@@ -497,7 +497,7 @@ def _applied(u_qp, ok, fallback, u_ref, lower, upper, u, active):
         active[i] = not ok[i] or changed
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _slab(r, w, extent):
     """Open interval of ``u`` with ``|r + u w| < extent`` (all or nothing where ``w = 0``)."""
     if w != 0:
@@ -506,7 +506,7 @@ def _slab(r, w, extent):
     return (-np.inf, np.inf) if abs(r) < extent else (np.inf, -np.inf)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _interval(rx, ry, wx, wy, hx, hy, d):
     """``(lo, hi)`` of :func:`excluded_interval` for one box: ``r = q - centre``, ``w``, half-widths ``h``, margin ``d``."""
     lo, hi = np.inf, -np.inf
@@ -534,7 +534,7 @@ def _interval(rx, ry, wx, wy, hx, hy, d):
     return lo, hi
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _intervals(rx, ry, wx, wy, hx, hy, d, lo, hi):
     """:func:`_interval` over flat arrays of equal length, into ``lo, hi``."""
     for i in range(rx.size):
@@ -563,7 +563,7 @@ def excluded_interval(q, w, centre, half_width, d):
     return lo.reshape(shape), hi.reshape(shape)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _closest(u, lower, upper, lo, hi):
     """:func:`closest_allowed` for one row: ``u`` scalar, ``lo, hi: (K,)``; returns ``(u*, feasible)``."""
     u = min(max(u, lower), upper)
@@ -590,7 +590,7 @@ def _closest(u, lower, upper, lo, hi):
     return u, False
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _closest_rows(u, lower, upper, lo, hi, out, feasible):
     """:func:`_closest` for every row of ``lo, hi: (batch, K)``, into ``out, feasible: (batch,)``."""
     for b in range(u.size):
@@ -618,7 +618,7 @@ def closest_allowed(u, lower, upper, lo, hi):
     return out, feasible
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _misses(rx, ry, wx, wy, hx, hy, d, lower, upper):
     """True where a box (``r, w, h, d`` as in :func:`_interval`) excludes no ``u`` between ``lower`` and ``upper``.
 
@@ -637,7 +637,7 @@ def _misses(rx, ry, wx, wy, hx, hy, d, lower, upper):
     return m < np.inf and (min(x0, x1) >= ex or max(x0, x1) <= -ex or min(y0, y1) >= ey or max(y0, y1) <= -ey)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _path_rows(r, w, half, n, d, u_ref, lower, upper, lo, hi):
     """Excluded intervals of the first ``n`` boxes of one row at margin ``d`` into ``lo, hi`` and the
     closest allowed input."""
@@ -646,13 +646,13 @@ def _path_rows(r, w, half, n, d, u_ref, lower, upper, lo, hi):
     return _closest(u_ref, lower, upper, lo[:n], hi[:n])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _beyond(point, centre, half):
     """``point - clip(point, centre - half, centre + half)``: how far a coordinate lies outside the box."""
     return point - min(max(point, centre - half), centre + half)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _checked(u, feasible, h, centre, d_safe, fallback):
     """One row's answer after its check: ``(u, feasible)``.
 
@@ -675,7 +675,7 @@ def _checked(u, feasible, h, centre, d_safe, fallback):
     return u, feasible and clear
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fallback, bisections, fault, u, feasible,
                  h_out):
     """The path filter on every row, into ``u, feasible: (batch,)`` and the clearance

@@ -11,9 +11,9 @@ from abc import ABC, abstractmethod
 from dataclasses import is_dataclass
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._io import describe, jsonable, parameters
 from sparc.agents import AgentModel
 from sparc.errors import ShapeError
@@ -112,7 +112,7 @@ def segment_distance(p0: np.ndarray, p1: np.ndarray, y0: np.ndarray, y1: np.ndar
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _segment_distances(p0, p1, y0, y1, out):
     """:func:`segment_distance` into ``out: (batch, N)``, with numpy's rounded operations: ``d0 = y0
     - p0``, ``dd = (y1 - p1) - d0``, ``s = clip(-(d0 . dd) / |dd|^2, 0, 1)`` (``/ 1`` where ``|dd|^2

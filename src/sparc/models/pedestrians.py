@@ -5,9 +5,9 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._io import jsonable
 from sparc.agents import AgentModel
 from sparc.errors import ConfigError, ShapeError
@@ -109,7 +109,7 @@ class CoupledGaussianPedestrian(AgentModel):
                          "vehicle_speed_max": self.vehicle_speed_max})
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _threat_arguments(p, y, sigmoid_scale, reach_scale, near_scale, centre, edge_scale, tanh_of, exp_of):
     """The arguments of :meth:`CoupledGaussianPedestrian.mean_velocity`'s ``tanh`` and ``exp``, as
     its numpy formulas round them: with the gap ``g = Y_par - s`` and ``r = hypot(g, Y_perp - y_v)``,
@@ -125,7 +125,7 @@ def _threat_arguments(p, y, sigmoid_scale, reach_scale, near_scale, centre, edge
             exp_of[0, b, i], exp_of[1, b, i] = ahead * reach_scale, math.hypot(gap, rel_y) * near_scale
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _mean_from(v, speed_scale, tanh_of, exp_of, evade, keep_away, centre_speed, walk, slow_down, out):
     """``phi`` from the ``tanh`` and ``exp`` of :func:`_threat_arguments`: ``speed = clip(v_x /
     v_max, 0, 1)``, ``tau = speed sigmoid exp(-max(g, 0) / L)``, ``phi_par = (c_e tau + c_p

@@ -69,9 +69,9 @@ from collections import namedtuple
 from dataclasses import asdict, dataclass, fields
 from typing import NamedTuple
 
-import numba
 import numpy as np
 
+from sparc._compiled import kernel
 from sparc._io import jsonable
 from sparc._numerics import norm2d
 from sparc._validation import as_array
@@ -236,7 +236,7 @@ def _parameters(c: SocialForceConfig) -> _PaperParameters:
     return _PaperParameters(**{k: float(v) for k, v in asdict(c).items() if k != "sigma"})
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _heading(vx, vy):
     """Unit heading ``(e_x, e_y)`` (``+x`` when stopped) and speed of one vehicle."""
     speed = norm2d(vx, vy)
@@ -245,7 +245,7 @@ def _heading(vx, vy):
     return 1.0, 0.0, speed
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _frame(vx, vy, c):
     """:func:`_heading` ``(e_x, e_y)`` of one vehicle, the length ``alpha_x |v_veh|`` of its contour's
     triangle and the length ``|(length, h)|`` of the triangle's slanted edges."""
@@ -254,7 +254,7 @@ def _frame(vx, vy, c):
     return ex, ey, length, norm2d(length, 0.5 * c.vehicle_width + c.l_e)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _contour(rx, ry, ex, ey, length, edge, c):
     """Signed distance and outward normal ``(d, n_x, n_y)`` of one pedestrian at ``r = y - p`` (see
     :func:`contour_distance`) from a vehicle heading ``e`` whose triangle is ``length`` long with
@@ -281,7 +281,7 @@ def _contour(rx, ry, ex, ey, length, edge, c):
     return sign * dist, nx * ex - ny * ey, nx * ey + ny * ex
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _contour_kernel(p, vv, y, c, d, n):
     """:func:`_contour` for every episode and pedestrian: ``d: (batch, N)``, ``n: (batch, N, 2)``."""
     for b in range(y.shape[0]):
@@ -291,7 +291,7 @@ def _contour_kernel(p, vv, y, c, d, n):
                                                        edge, c)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _vehicle_kernel(p, vv, y, v, c, exponent, n, anisotropy):
     """The parts of :func:`vehicle_force` before its ``exp``, each ``[b, i]``: ``exponent = -b_veh (d - R)``
     ``(batch, N)``, the contour's normal ``n`` ``(batch, N, 2)`` and ``A_sin(phi)`` ``(batch, N)``."""
@@ -310,7 +310,7 @@ def _vehicle_kernel(p, vv, y, v, c, exponent, n, anisotropy):
             anisotropy[b, i] = 1.0 if d - c.radius < 0 else c.lambda_veh + (1.0 - c.lambda_veh) * 0.5 * (1.0 + cos_phi)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _vehicle_term(e, n, anisotropy, b, i, c):
     """``F_veh = A_veh e A_sin n`` of pedestrian ``i`` of episode ``b`` from :func:`_vehicle_kernel`'s
     arrays, ``e = exp(exponent)``."""
@@ -318,7 +318,7 @@ def _vehicle_term(e, n, anisotropy, b, i, c):
     return magnitude * n[b, i, 0], magnitude * n[b, i, 1]
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _vehicle_force_kernel(e, n, anisotropy, c, out):
     """:func:`_vehicle_term` for every episode and pedestrian into ``out: (batch, N, 2)``."""
     for b in range(out.shape[0]):
@@ -332,7 +332,7 @@ def _vehicle_force_kernel(e, n, anisotropy, c, out):
 # check, which would stop that) is safe as no divisor is zero: each is ``max(., _TINY)`` or a constant.
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@kernel(error_model="numpy")
 def _pair(y, v, i, j, b):
     """``n_ij = (y_j - y_i) / |y_j - y_i|``, ``|y_j - y_i|`` and ``u = v_i - v_j`` of one pair (zero
     normal for coincident pedestrians). Swapping ``i`` and ``j`` negates ``n_ij`` and ``u`` exactly."""
@@ -342,13 +342,13 @@ def _pair(y, v, i, j, b):
     return rx * inv, ry * inv, dc, v[i, 0, b] - v[j, 0, b], v[i, 1, b] - v[j, 1, b]
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@kernel(error_model="numpy")
 def _speed(v, i, b):
     """``max(|v_i|, _TINY)``."""
     return max(math.sqrt(v[i, 0, b] * v[i, 0, b] + v[i, 1, b] * v[i, 1, b]), _TINY)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@kernel(error_model="numpy")
 def _pair_cosines_kernel(y, v, cos_u, cos_v, clip_v):
     """For each pair ``k = (i, j)``: ``cos psi`` (psi between ``u`` and ``n_ij``, 0 for ``u = 0``) clipped
     to [-1, 1] into ``cos_u: (P, batch)``; ``cos phi_i = n_ij . v_i / |v_i|`` and ``cos phi_j = n_ji . v_j / |v_j|``
@@ -372,14 +372,14 @@ def _pair_angles(cos_u, clip_v, c) -> None:
     np.arccos(clip_v, out=clip_v)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@kernel(error_model="numpy")
 def _decay(d, d0, magnitude, smoothing):
     """``M / (2 d0) (d0 - d + sqrt((d0 - d)^2 + sigma^2))``: ``M (1 - d / d0)`` smoothed around ``d0``."""
     e = d0 - d
     return (magnitude / (2.0 * d0)) * (e + math.sqrt(e * e + smoothing * smoothing))
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@kernel(error_model="numpy")
 def _nearer(nearest, cos_phi, angle, d, c, cos_fov):
     """``min(nearest, d / (1 - lambda_S phi / pi))`` for a neighbour in view (``cos phi > cos_fov``,
     positive weight), else ``nearest``."""
@@ -387,7 +387,7 @@ def _nearer(nearest, cos_phi, angle, d, c, cos_fov):
     return min(nearest, d / max(weight, _TINY)) if cos_phi > cos_fov and weight > 0 else nearest
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@kernel(error_model="numpy")
 def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, cos_v, view_angle, force, s):
     """``sum_j F_ij`` into ``force: (N, 2, batch)`` and the sparseness into ``s: (N, batch)`` (see
     :func:`pedestrian_force`, :func:`sparseness`) from :func:`_pair_cosines_kernel`'s ``cos_v`` and
@@ -420,13 +420,13 @@ def _pair_forces_kernel(y, v, c, cos_fov, nav_angle, cos_v, view_angle, force, s
             k += 1
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _beta(force_norm, c):
     """``clip((F_2 - |F_veh|) / (F_2 - F_1), 0, 1)``."""
     return min(max((c.F_2 - force_norm) / (c.F_2 - c.F_1), 0.0), 1.0)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _limits(s, force_norm, c):
     """``(v_lim, a_lim)`` of :func:`motion_limits` for one pedestrian."""
     v_lim = (c.v_dense + min(c.beta_vS * max(s - c.S_v0, 0.0), c.v_normal - c.v_dense)
@@ -436,7 +436,7 @@ def _limits(s, force_norm, c):
     return v_lim, a_lim
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _destination(y_y, vx, vy, force_norm, c):
     """``F_des`` of :func:`destination_force` for one pedestrian at height ``y_y`` moving at ``(vx, vy)``."""
     delta = c.goal_y - y_y
@@ -445,21 +445,21 @@ def _destination(y_y, vx, vy, force_norm, c):
     return -gain * vx, gain * (vd_y - vy)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _beta_kernel(force_norm, c, out):
     """:func:`_beta` over a flat array."""
     for k in range(force_norm.size):
         out[k] = _beta(force_norm[k], c)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _limits_kernel(s, force_norm, c, v_lim, a_lim):
     """:func:`_limits` over flat arrays."""
     for k in range(s.size):
         v_lim[k], a_lim[k] = _limits(s[k], force_norm[k], c)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _destination_kernel(y, v, force_norm, c, out):
     """:func:`_destination` for every episode and pedestrian into ``out: (batch, N, 2)``."""
     for b in range(y.shape[0]):
@@ -467,7 +467,7 @@ def _destination_kernel(y, v, force_norm, c, out):
             out[b, i, 0], out[b, i, 1] = _destination(y[b, i, 1], v[b, i, 0], v[b, i, 1], force_norm[b, i], c)
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _scaled(x, y, limit):
     """``(x, y)`` scaled down to norm ``<= limit``."""
     norm = norm2d(x, y)
@@ -475,7 +475,7 @@ def _scaled(x, y, limit):
     return x * factor, y * factor
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _step_kernel(y, v, c, e, n, anisotropy, pairs, noise, sigma_x, sigma_y, f_veh, f_des, f_ped, v_lim, a_lim, out):
     """Every force, the limits and the velocity of a step from the geometry (:func:`_vehicle_kernel`,
     :func:`_pair_angles`): ``sum_j F_ij`` and ``S`` (:func:`_pair_forces_kernel` on ``pairs``, its
@@ -843,7 +843,7 @@ class ReleasedSocialForceConfig:
 _ReleasedParameters = namedtuple("_ReleasedParameters", [f.name for f in fields(ReleasedSocialForceConfig)])
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _closest_on_segment(px, py, x1, y1, x2, y2):
     """Closest point of the segment ``(x1, y1) -> (x2, y2)`` to ``(px, py)`` and its squared distance."""
     dx, dy = x2 - x1, y2 - y1
@@ -852,7 +852,7 @@ def _closest_on_segment(px, py, x1, y1, x2, y2):
     return cx, cy, (px - cx) ** 2 + (py - cy) ** 2
 
 
-@numba.njit(cache=True, nogil=True)
+@kernel
 def _released_kernel(p, vv, y, v, c, f_veh, f_des, out):
     """One step of :class:`ReleasedSocialForcePedestrian` for every episode and pedestrian (equations there).
 
