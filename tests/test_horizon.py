@@ -280,9 +280,10 @@ def test_authors_benchmark_fits_beside_evaluation_with_the_same_results(tmp_path
         assert serial["controllers"] == pooled["controllers"] and serial["closed_loop"] == pooled["closed_loop"]
         assert set(serial["timings_s"]) == set(pooled["timings_s"])
 
-    fit = paper._fit
+    fit, progress = paper._fit, {}
 
     def failing_fit(config, executor):
+        progress[config.scenario.pedestrians] = config.progress
         if config.scenario.pedestrians == 2:
             raise RuntimeError("the second fit fails")
         return fit(config, executor)
@@ -291,8 +292,10 @@ def test_authors_benchmark_fits_beside_evaluation_with_the_same_results(tmp_path
     with pytest.raises(RuntimeError, match="the second fit fails"):
         paper.run_authors(paper.PaperStudyConfig.default(episodes=40, train_trajectories=30, val_trajectories=5,
                                                          cal_trajectories=20, horizon=3, alphas=(0.5,),
-                                                         train=paper.TrainConfig(epochs=1), figures=False),
+                                                         train=paper.TrainConfig(epochs=1), figures=False,
+                                                         progress=True),
                           counts=(1, 2), closed_loop=False, executor=_Serial())
+    assert progress == {1: True, 2: False}  # the fit beside an evaluation draws no progress bars
 
 
 class _Serial:

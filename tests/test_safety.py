@@ -520,6 +520,26 @@ def test_a_barrier_or_system_of_the_wrong_shape_is_refused_before_the_kernels():
         def fallback_control(self, x):
             return np.zeros(len(x))
 
-    with pytest.raises(ShapeError, match=r"NoBrake.fallback_control must give \(batch, m\) = \(5, 1\); got \(5,\)"):
-        SafetyFilter(system=NoBrake(), d_safe=1.0)(np.zeros((5, 1)), np.zeros((5, 1)),
-                                                   BoxRegion(np.zeros((5, 1, 2)), np.ones(2)))
+    class FickleBrake(RoadVehicle1D):  # right on the probe's 3 rows
+        def fallback_control(self, x):
+            return np.zeros((len(x), 1) if len(x) == 3 else len(x))
+
+    for make in (SafetyFilter, PathFilter):
+        with pytest.raises(ShapeError, match=r"NoBrake.fallback_control must give \(batch, m\) = \(3, 1\); "
+                                             r"got \(3,\)"):
+            make(system=NoBrake(), d_safe=1.0)
+    x, u = np.array([[-10.0], [0.0], [5.0], [8.0], [9.0]]), np.full((5, 1), 10.0)
+    region = BoxRegion(np.tile([0.0, RoadVehicle1D().lane_y], (5, 1, 1)), np.ones(2))  # s = 0 is inside: infeasible
+    with pytest.raises(ShapeError, match=r"FickleBrake.fallback_control must give \(batch, m\) = \(5, 1\); "
+                                         r"got \(5,\)"):
+        SafetyFilter(system=FickleBrake(), d_safe=1.0)(x, u, region)
+    with pytest.raises(ShapeError, match=r"FickleBrake.fallback_control must give"):
+        PathFilter(system=FickleBrake(), d_safe=1.0)(x, u, region, lead_time=[1.0])
+
+    class Flat(RoadVehicle1D):  # a position of the wrong shape would be read past its end
+        def position(self, x):
+            return super().position(x)[:, :1]
+
+    with pytest.raises(ShapeError, match=r"Flat.position\(x\) and velocity\(x, u\) must give \(batch, 2\) = "
+                                         r"\(5, 2\); got \(5, 1\) and \(5, 2\)"):
+        PathFilter(system=Flat(), d_safe=1.0)(x, u, region, lead_time=[1.0])

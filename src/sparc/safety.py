@@ -307,6 +307,15 @@ def _changed(u, u_ref, lower, upper) -> np.ndarray:
     return np.abs(u - np.clip(u_ref, lower, upper)) > FEASIBILITY_TOLERANCE * (1.0 + np.abs(u))
 
 
+def _fallback(system: ControlAffineSystem, x: np.ndarray) -> np.ndarray:
+    """``system.fallback_control(x)`` at ``x: (batch, n)`` with non-finite entries as 0, ``(batch, m)``."""
+    fallback = np.asarray(system.fallback_control(np.where(np.isfinite(x), x, 0.0)), dtype=float)
+    if fallback.shape != (len(x), system.input_dim):
+        raise ShapeError(f"{type(system).__name__}.fallback_control must give (batch, m) = ({len(x)}, "
+                         f"{system.input_dim}); got {fallback.shape}")
+    return fallback
+
+
 def _filter_inputs(system: ControlAffineSystem, x, u_ref, region: BoxRegion) -> tuple[np.ndarray, np.ndarray]:
     """``x: (batch, n)`` and ``u_ref: (batch, m)`` as float arrays whose batch is the region's;
     non-finite entries are allowed (they are faults, answered with the fallback control)."""
@@ -368,6 +377,7 @@ class SafetyFilter:
         check_choice(self.backend, "backend", ("auto", "exact", "daqp"))
         check_choice(self.relative_degree, "relative_degree", (1, 2))
         check_bounds(self.system)
+        _fallback(self.system, np.zeros((3, self.system.state_dim)))  # its shape, before a step needs it
         if self.barrier is not None:
             if self.relative_degree != 1:
                 raise ValueError("a user barrier needs relative_degree=1 (the second-order constraint needs the "
@@ -431,12 +441,9 @@ class SafetyFilter:
             sol = solve_cbf_qp(u_sound, A, b, lo, hi)
         else:
             sol = solve_qp_daqp(u_sound, A, b, lo, hi)
-        fallback = np.asarray(self.system.fallback_control(np.where(np.isfinite(x), x, 0.0)), dtype=float)
-        if fallback.shape != u_ref.shape:
-            raise ShapeError(f"{type(self.system).__name__}.fallback_control must give (batch, m) = {u_ref.shape}; "
-                             f"got {fallback.shape}")
-        u, active = np.empty_like(u_ref), np.empty(len(x), bool)
         ok = sol.feasible & ~fault
+        fallback = u_sound if ok.all() else _fallback(self.system, x)  # _applied reads it only where not ok
+        u, active = np.empty_like(u_ref), np.empty(len(x), bool)
         _applied(sol.u, ok, fallback, u_sound, lo, hi, u, active)
         return FilterResult(u=u, h=h, active=active, feasible=ok, fault=fault)
 
@@ -767,6 +774,7 @@ class PathFilter:
     def __post_init__(self):
         check_positive(self.d_safe, "d_safe", allow_zero=True)
         check_bounds(self.system)
+        _fallback(self.system, np.zeros((3, self.system.state_dim)))  # its shape, before a step needs it
         if self.system.input_dim != 1:
             raise ValueError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
                              f"input_dim={self.system.input_dim}")
@@ -790,12 +798,16 @@ class PathFilter:
         if nan_half.any():
             fault |= np.broadcast_to(nan_half, centre.shape).any(axis=(1, 2))
         sound = np.where(fault[:, None], 0.0, x)
-        v0 = self.system.velocity(sound, np.zeros((len(x), 1)))
-        v1 = self.system.velocity(sound, np.ones((len(x), 1))) - v0
-        fallback = self.system.fallback_control(np.where(np.isfinite(x), x, 0.0))[:, 0]
+        position = np.asarray(self.system.position(sound), dtype=float)
+        v0 = np.asarray(self.system.velocity(sound, np.zeros((len(x), 1))), dtype=float)
+        v1 = np.asarray(self.system.velocity(sound, np.ones((len(x), 1))), dtype=float) - v0
+        if position.shape != (len(x), 2) or v0.shape != (len(x), 2):
+            raise ShapeError(f"{type(self.system).__name__}.position(x) and velocity(x, u) must give (batch, 2) = "
+                             f"({len(x)}, 2); got {position.shape} and {v0.shape}")
+        fallback = _fallback(self.system, x)[:, 0]
         u, h, feasible = np.empty(len(x)), np.empty(centre.shape[:2]), np.empty(len(x), bool)
         ur = np.where(fault, 0.0, u_ref[:, 0])
-        _path_filter(self.system.position(sound), v0, v1, lead_time, centre, half, float(self.d_safe), ur, lower,
-                     upper, fallback, self.bisections, fault, u, feasible, h)
+        _path_filter(position, v0, v1, lead_time, centre, half, float(self.d_safe), ur, lower, upper, fallback,
+                     self.bisections, fault, u, feasible, h)
         return FilterResult(u=u[:, None], h=h, active=~feasible | _changed(u, ur, lower, upper), feasible=feasible,
                             fault=fault)

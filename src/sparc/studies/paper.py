@@ -370,7 +370,8 @@ def _run_each(configs: dict, outs: dict, executor) -> dict:
     (collection, training, calibration) is made in a background thread while the study before it
     is evaluated: training runs in this process and would leave the executor's workers idle,
     evaluation runs on them. The results are those of one ``run`` after the other (every stage
-    draws from its own seeds); the stages' times in ``timings_s`` then overlap."""
+    draws from its own seeds); the stages' times in ``timings_s`` then overlap. A fit beside an
+    evaluation shows no progress bars (two would share the terminal's line)."""
     if executor is None or not configs:
         return {key: run(config, outs[key]) for key, config in configs.items()}
     keys, studies = list(configs), {}
@@ -378,7 +379,9 @@ def _run_each(configs: dict, outs: dict, executor) -> dict:
     for key, after in zip(keys, keys[1:] + [None]):
         fitted = pending.result()
         if after is not None:
-            pending = _in_background(_fitted, configs[after], outs[after], executor)
+            log.info("fitting N = %s in the background while N = %s is evaluated", after, key)
+            pending = _in_background(_fitted, dataclasses.replace(configs[after], progress=False), outs[after],
+                                     executor)
         studies[key] = _study(configs[key], fitted, outs[key], executor)
     return studies
 
