@@ -541,5 +541,5 @@ def test_a_barrier_or_system_of_the_wrong_shape_is_refused_before_the_kernels():
             return super().position(x)[:, :1]
 
     with pytest.raises(ShapeError, match=r"Flat.position\(x\) and velocity\(x, u\) must give \(batch, 2\) = "
-                                         r"\(5, 2\); got \(5, 1\) and \(5, 2\)"):
+                                         r"\(5, 2\); got \(5, 1\), and \(5, 2\) and \(5, 2\) at u = 0 and 1"):
         PathFilter(system=Flat(), d_safe=1.0)(x, u, region, lead_time=[1.0])

@@ -799,11 +799,11 @@ class PathFilter:
             fault |= np.broadcast_to(nan_half, centre.shape).any(axis=(1, 2))
         sound = np.where(fault[:, None], 0.0, x)
         position = np.asarray(self.system.position(sound), dtype=float)
-        v0 = np.asarray(self.system.velocity(sound, np.zeros((len(x), 1))), dtype=float)
-        v1 = np.asarray(self.system.velocity(sound, np.ones((len(x), 1))), dtype=float) - v0
-        if position.shape != (len(x), 2) or v0.shape != (len(x), 2):
+        v0, v_one = (np.asarray(self.system.velocity(sound, np.full((len(x), 1), u)), dtype=float) for u in (0.0, 1.0))
+        if not position.shape == v0.shape == v_one.shape == (len(x), 2):
             raise ShapeError(f"{type(self.system).__name__}.position(x) and velocity(x, u) must give (batch, 2) = "
-                             f"({len(x)}, 2); got {position.shape} and {v0.shape}")
+                             f"({len(x)}, 2); got {position.shape}, and {v0.shape} and {v_one.shape} at u = 0 and 1")
+        v1 = v_one - v0
         fallback = _fallback(self.system, x)[:, 0]
         u, h, feasible = np.empty(len(x)), np.empty(centre.shape[:2]), np.empty(len(x), bool)
         ur = np.where(fault, 0.0, u_ref[:, 0])
