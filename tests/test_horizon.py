@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from sparc.conformal import BoxRegion, HorizonCalibrator, conformal_rank
+from sparc.conformal import BoxRegion, HorizonCalibrator, conformal_rank, horizon_boxes
 from sparc.control import Action, Controller, Observation, SPARCController
 from sparc.data import collect, residuals
 from sparc.errors import ShapeError
@@ -106,6 +106,16 @@ def test_horizon_predict_region_gives_the_controllers_multi_step_boxes():
                                                    f"{K_STEPS}, 2), the mean velocities over the next j = 1..{K_STEPS} "
                                                    f"steps; got (4, {AGENTS}, 2)")):
         cal.predict_region(position, velocity[:, :, 0], dt, 0.2)
+
+    class TooMany(Fixed):  # more agents than the scene: their boxes would be read past the positions' end
+        def predict_horizon(self, windows):
+            return np.concatenate([velocity, velocity], axis=1)
+
+    ctl = SPARCController.calibrated(TooMany(), cal, 0.2, SafetyFilter(system=scenario.system, d_safe=1.0), dt)
+    with pytest.raises(ShapeError, match=re.escape(f"got (4, {2 * AGENTS}, {K_STEPS}, 2)")):
+        ctl.act(Observation(0, x, position, np.zeros((4, 1, 4 + 2 * AGENTS)), np.ones((4, 1))))
+    with pytest.raises(ShapeError, match=re.escape(f"(batch, N, k, 2) = (4, {AGENTS}, 1, 2)")):
+        horizon_boxes(position, velocity, dt, cal.radius(0.2)[:1])  # a radius of a shorter horizon
 
 
 def test_horizon_agent_draws_only_steps_before_the_episode_finished():

@@ -6,6 +6,7 @@ import pytest
 
 from baseline import baseline
 from sparc.conformal import BoxRegion
+from sparc.errors import ShapeError
 from sparc.models.vehicles import DoubleIntegrator2D, RoadVehicle1D
 from sparc.safety import PathFilter, closest_allowed, excluded_interval
 from sparc.systems import FunctionalSystem
@@ -160,6 +161,11 @@ def test_closest_allowed_with_unbounded_inputs_and_bad_intervals():
     assert ok[0] and u[0] == 0.5
     with pytest.raises(ValueError, match="must not be NaN; got 2 NaN ends"):
         closest_allowed(np.array([1.0]), 0.0, 3.0, np.array([[np.nan, 0.0]]), np.array([[np.nan, 2.0]]))
+    # the kernel indexes without bounds checks: intervals of the wrong shape are refused
+    for lo, hi in ((np.zeros((1, 1)), np.ones((1, 1))), (np.zeros((3, 2)), np.ones((3, 1)))):
+        with pytest.raises(ShapeError, match=rf"u must be \(batch,\) and lo, hi both \(batch, K\); got u \(3,\), "
+                                             rf"lo \({lo.shape[0]}, {lo.shape[1]}\) and hi"):
+            closest_allowed(np.zeros(3), 0.0, 3.0, lo, hi)
 
 
 def test_path_filter_infinite_region_is_not_a_fault():

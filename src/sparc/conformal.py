@@ -370,14 +370,7 @@ class HorizonCalibrator(ConformalCalibrator):
         Returns centres ``(batch, N, k, 2)`` and half-widths ``(k, 2)``: the ``horizon_region``
         :class:`sparc.control.SPARCController` keeps out of.
         """
-        radius = self.radius(alpha)
-        position = as_array(position, "position", shape=(None, None, 2), finite=False)
-        velocity = as_array(velocity, "velocity", finite=False)
-        expected = (*position.shape[:2], radius.shape[0], 2)
-        if velocity.shape != expected:
-            raise ShapeError(f"velocity must have shape (batch, N, k, 2) = {expected}, the mean velocities over the "
-                             f"next j = 1..{radius.shape[0]} steps; got {velocity.shape}")
-        return horizon_boxes(position, velocity, dt, radius)
+        return horizon_boxes(position, velocity, dt, self.radius(alpha))
 
     def to_dict(self) -> dict:
         out = {**super().to_dict(), "seed": self.seed, "weighting": self.weighting}
@@ -401,9 +394,14 @@ def horizon_boxes(position: np.ndarray, velocity: np.ndarray, dt: float, radius:
     ``position: (batch, N, 2)``, mean velocities ``velocity: (batch, N, k, 2)`` and radii
     ``radius: (k, 2)`` (m/s) -> centres ``(batch, N, k, 2)``, half-widths ``j dt R_j: (k, 2)``.
     """
-    steps = dt * np.arange(1, radius.shape[0] + 1)[:, None]  # (k, 1): j dt
-    velocity = np.asarray(velocity, dtype=float)
-    batch, agents, k = velocity.shape[:3]
+    radius = as_array(radius, "radius", shape=(None, 2), finite=False)
+    position = as_array(position, "position", shape=(None, None, 2), finite=False)
+    velocity = as_array(velocity, "velocity", finite=False)
+    (batch, agents), k = position.shape[:2], radius.shape[0]
+    if velocity.shape != (batch, agents, k, 2):
+        raise ShapeError(f"velocity must have shape (batch, N, k, 2) = {(batch, agents, k, 2)}, the mean velocities "
+                         f"over the next j = 1..{k} steps; got {velocity.shape}")
+    steps = dt * np.arange(1, k + 1)[:, None]  # (k, 1): j dt
     centre = np.empty((batch, agents, k, 2))
     _horizon_centres(np.ascontiguousarray(position, dtype=float).reshape(-1, 2),
                      np.ascontiguousarray(velocity).reshape(batch * agents, 2 * k), np.repeat(steps[:, 0], 2),

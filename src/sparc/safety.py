@@ -615,13 +615,15 @@ def closest_allowed(u, lower, upper, lo, hi):
     else the nearer admissible end of its component (the lower one on a tie); no admissible end
     means infeasible (``u*`` is ``clip(u)`` there).
     """
+    u, lo, hi = (np.ascontiguousarray(v, dtype=float) for v in (u, lo, hi))
+    if u.ndim != 1 or lo.ndim != 2 or lo.shape != hi.shape or len(lo) != len(u):
+        raise ShapeError(f"closest_allowed: u must be (batch,) and lo, hi both (batch, K); got u {u.shape}, lo "
+                         f"{lo.shape} and hi {hi.shape}")
     if np.isnan(lo).any() or np.isnan(hi).any():
         raise ValueError("closest_allowed: the intervals must not be NaN; got "
                          f"{int(np.isnan(lo).sum() + np.isnan(hi).sum())} NaN ends")
-    u = np.ascontiguousarray(u, dtype=float)
     out, feasible = np.empty(u.shape), np.empty(u.shape, bool)
-    _closest_rows(u, float(lower), float(upper), np.ascontiguousarray(lo, dtype=float),
-                  np.ascontiguousarray(hi, dtype=float), out, feasible)
+    _closest_rows(u, float(lower), float(upper), lo, hi, out, feasible)
     return out, feasible
 
 
