@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from sparc import _compiled
+from sparc import _compiled, _io
 
 PKG = Path(_compiled.__file__).parent
 
@@ -24,21 +24,21 @@ def _copy_package(tmp_path: Path) -> Path:
 
 def test_the_digest_changes_with_any_file_and_only_then(tmp_path):
     root = _copy_package(tmp_path) / "sparc"
-    before = _compiled.sources_digest.__wrapped__(root)
-    assert _compiled.sources_digest.__wrapped__(root) == before
+    before = _io.sources_digest.__wrapped__(root)
+    assert _io.sources_digest.__wrapped__(root) == before
     (root / "__pycache__").mkdir()
     (root / "__pycache__" / "x.nbi").write_bytes(b"cache files are not sources")
-    assert _compiled.sources_digest.__wrapped__(root) == before
+    assert _io.sources_digest.__wrapped__(root) == before
     edited = root / "models" / "vehicles.py"
     edited.write_text(edited.read_text() + "\n")
-    assert _compiled.sources_digest.__wrapped__(root) != before
+    assert _io.sources_digest.__wrapped__(root) != before
     edited.write_text(edited.read_text()[:-1])
-    assert _compiled.sources_digest.__wrapped__(root) == before
+    assert _io.sources_digest.__wrapped__(root) == before
     (root / "extra.py").write_text("")
-    assert _compiled.sources_digest.__wrapped__(root) != before
+    assert _io.sources_digest.__wrapped__(root) != before
     (root / "extra.py").rename(root / "models" / "extra.py")  # a path is part of the digest
-    moved = _compiled.sources_digest.__wrapped__(root)
-    assert moved != before and moved != _compiled.sources_digest.__wrapped__(root.parent)
+    moved = _io.sources_digest.__wrapped__(root)
+    assert moved != before and moved != _io.sources_digest.__wrapped__(root.parent)
 
 
 @pytest.mark.parametrize("module", ["sparc._numerics", "sparc.conformal", "sparc.safety", "sparc.metrics",
@@ -49,7 +49,7 @@ def test_every_kernel_is_stamped_with_the_package_digest(module):
                    if hasattr(f, "py_func") and f.py_func.__module__ == module]
     assert dispatchers, f"{module} has no kernels"
     for dispatcher in dispatchers:
-        assert dispatcher._cache._impl.locator.get_source_stamp() == _compiled.sources_digest(), dispatcher
+        assert dispatcher._cache._impl.locator.get_source_stamp() == _io.sources_digest(), dispatcher
 
 
 _PROBE = """

@@ -112,6 +112,26 @@ def test_results_file_refuses_corruption(study, tmp_path):
         read_results(tmp_path / "cut.json")
 
 
+def test_nothing_is_reused_through_the_same_out_after_the_library_sources_changed(tmp_path, monkeypatch, caplog):
+    """A ``git pull`` or an edit of the library between two runs into one directory: the fit and
+    every shard are made again (the digest of the sources is in their keys)."""
+    from sparc import _io
+    from sparc.studies import paper
+
+    small = dict(TINY, train_trajectories=30, episodes=100, alphas=(0.15,), alpha_sweep=(), figures=False)
+    config = PaperStudyConfig.default(**small, controllers=("reference", "cbf:joint"))
+    first = run(config, out=tmp_path)
+    shards = {p.name for p in (tmp_path / "shards").iterdir()}
+    assert first.results["sparc_sources"] == _io.sources_digest()
+    for module in (_io, paper):
+        monkeypatch.setattr(module, "sources_digest", lambda: "edited")
+    caplog.set_level("INFO", logger="sparc")
+    again = run(config, out=tmp_path)
+    assert "not reusing the fitted model" in caplog.text and "other library sources made it" in caplog.text
+    assert len(shards) == 2 and len(list((tmp_path / "shards").iterdir())) == 4  # each controller's shards anew
+    assert again.results["controllers"] == first.results["controllers"]  # the same code in fact: the same numbers
+
+
 def test_changed_pedestrian_model_is_not_reused_through_the_same_out(tmp_path, monkeypatch):
     """The issue's example through run(config, out=...): neither the fitted model nor any row, the
     reference row included, survives a change to the user's pedestrian model."""

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from oracle import OraclePredictor
+from sparc import _io
 from sparc.control import ReferenceController, SPARCController
 from sparc.errors import ShapeError
 from sparc.metrics import clopper_pearson, summarise
@@ -106,6 +107,9 @@ def test_shard_store_misses_when_anything_the_shards_depend_on_changes(tmp_path,
         with monkeypatch.context() as m:
             m.setattr(cls, name, value)
             keys.append(key())
+    with monkeypatch.context() as m:  # the library's sources changed
+        m.setattr(_io, "sources_digest", lambda: "edited")
+        keys.append(key())
     assert len(set(keys)) == len(keys)
 
 

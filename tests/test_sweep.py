@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from sparc import __version__
-from sparc._io import write_results
+from sparc._io import sources_digest, write_results
 from sparc.errors import ConfigError
 from sparc.execution import dask_executor
 from sparc.studies.paper import PaperStudyConfig
@@ -145,13 +145,15 @@ def test_serial_sweep_writes_runs_tables_and_plot(serial):
 
 def test_resubmitted_sweep_skips_finished_runs_and_redoes_stale_ones(serial, caplog):
     result, out = serial
-    stale = out / "runs" / result.runs[1].name / "results.json"
-    doc = json.loads(stale.read_text())
-    write_results(stale, {**doc, "sparc_version": "0.0.0"})  # a whole file, from another SPARC version
+    stale = [out / "runs" / result.runs[i].name / "results.json" for i in (1, 2)]
+    for path, change in zip(stale, ({"sparc_version": "0.0.0"}, {"sparc_sources": "edited"})):
+        write_results(path, {**json.loads(path.read_text()), **change})  # whole files, made by other code
     again = run_sweep(SweepConfig.from_dict(TINY), out)
-    assert again.skipped == [s.name for i, s in enumerate(result.runs) if i != 1]
-    assert "holds another config or SPARC version" in caplog.text
-    assert json.loads(stale.read_text())["sparc_version"] == __version__
+    assert again.skipped == [s.name for i, s in enumerate(result.runs) if i not in (1, 2)]
+    assert "holds another config or SPARC version or sources" in caplog.text
+    for path in stale:
+        doc = json.loads(path.read_text())
+        assert doc["sparc_version"] == __version__ and doc["sparc_sources"] == sources_digest()
     assert _without_timings(again.results) == _without_timings(result.results)
 
 

@@ -5,36 +5,25 @@ the compiled functions it calls from other modules (:func:`sparc._numerics.clip`
 :func:`sparc.conformal.box_distance`, ...), so after an edit or a ``git pull`` into an editable
 install that changes only those, its cached copy would run the old code. A :func:`kernel` is
 cached where numba would cache it (``NUMBA_CACHE_DIR``, the module's ``__pycache__`` or the
-user-wide cache), but its entries are stamped with a digest of every source file of the package:
-any change to the package's sources misses the cache and the kernels compile again (about 10 s).
+user-wide cache), but its entries are stamped with :func:`sparc._io.sources_digest`, a digest of
+every source file of the package: any change to the package's sources misses the cache and the
+kernels compile again (about 10 s).
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
-from pathlib import Path
 
 import numba
 from numba.core import caching
 
-__all__ = ["kernel", "sources_digest"]
+from sparc._io import sources_digest
 
-_PACKAGE = Path(__file__).resolve().parent
-
-
-@functools.lru_cache(maxsize=None)
-def sources_digest(root: Path = _PACKAGE) -> str:
-    """SHA-256 over the relative path and the bytes of every ``*.py`` file under ``root``."""
-    digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-    return digest.hexdigest()
+__all__ = ["kernel"]
 
 
 class _PackageStamp:
-    """A numba cache locator whose source stamp is :func:`sources_digest` of the package."""
+    """A numba cache locator whose source stamp is the package's :func:`sources_digest`."""
 
     def get_source_stamp(self):
         return sources_digest()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -17,7 +18,8 @@ from sparc.errors import FileFormatError
 RESULTS_VERSION = 1
 
 __all__ = ["write_results", "read_results", "atomic_write_bytes", "atomic_write_text", "write_json", "write_checked", "read_checked",
-           "write_checked_json", "read_checked_json", "describe", "differences", "parameters", "class_parameters", "digest"]
+           "write_checked_json", "read_checked_json", "describe", "differences", "parameters", "class_parameters", "digest",
+           "sources_digest"]
 
 
 def _umask() -> int:
@@ -120,6 +122,20 @@ def jsonable(obj):
 def digest(content) -> str:
     """SHA-256 (hex) of ``content``'s canonical JSON (keys sorted): equal content, equal digest in any process."""
     return hashlib.sha256(_canonical(content)).hexdigest()
+
+
+_PACKAGE = Path(__file__).resolve().parent
+
+
+@functools.lru_cache(maxsize=None)
+def sources_digest(root: Path = _PACKAGE) -> str:
+    """SHA-256 over the relative path and the bytes of every ``*.py`` file under ``root`` (by
+    default the package's sources): the library code a stored result was made by."""
+    digest = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
 
 
 _LIBRARY_MODULES = ("sparc", "builtins", "abc")

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sparc._io import differences, jsonable, read_checked, write_checked
+from sparc._io import differences, jsonable, read_checked, sources_digest, write_checked
 from sparc._validation import check_alpha, check_positive_int
 from sparc.closed_loop import ClosedLoopConfig, RecalibrationResult, certify, recalibrate
 from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator
@@ -118,7 +118,9 @@ class FittedSPARC:
     (:meth:`Scenario.to_dict`) of the scenario fitted for, ``collection`` of the one its data were
     rolled out in (None: the same); ``training``: the loss curves; ``timings``: seconds per stage;
     ``closed_loop``: ``(score, alpha)`` -> the closed-loop calibration of that controller
-    (:func:`recalibrate_closed_loop`; its radius replaces the open-loop one in :meth:`controller`).
+    (:func:`recalibrate_closed_loop`; its radius replaces the open-loop one in :meth:`controller`);
+    ``sources``: the digest of the library's sources that made it (:func:`sparc._io.sources_digest`;
+    None for a file saved before it was recorded).
     """
 
     predictor: Predictor
@@ -129,6 +131,7 @@ class FittedSPARC:
     training: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     closed_loop: dict = field(default_factory=dict)
+    sources: str | None = field(default_factory=sources_digest)
 
     def controller(self, score: str, alpha: float, safety_filter: SafetyFilter | PathFilter, dt: float, *,
                    name: str = "sparc", open_loop: bool = False) -> SPARCController:
@@ -153,8 +156,7 @@ class FittedSPARC:
         meta = {"predictor": base.state(), "horizon": getattr(self.predictor, "horizon", 1),
                 "calibrators": {k: c.to_dict() for k, c in self.calibrators.items()},
                 "scenario": self.scenario, "collection": self.collection, "config": self.config.to_dict(),
-                "training": self.training,
-                "timings": self.timings,
+                "training": self.training, "timings": self.timings, "sources": self.sources,
                 "closed_loop": [{"score": k[0], "alpha": k[1], "radius": np.asarray(r.radius).tolist(),
                                  "event": r.calibrator.event, "result": r.to_dict()}
                                 for k, r in self.closed_loop.items()]}
@@ -185,7 +187,7 @@ class FittedSPARC:
         train = {**config["train"], "hidden": tuple(config["train"]["hidden"])}
         config = FitConfig(**{**config, "train": TrainConfig(**train)})
         fitted = cls(predictor, calibrators, meta["scenario"], config, meta["collection"], meta["training"],
-                     meta["timings"])
+                     meta["timings"], sources=meta.get("sources"))
         for item in meta.get("closed_loop", []):
             fitted.closed_loop[(item["score"], float(item["alpha"]))] = _stored_recalibration(item, calibrators)
         return fitted

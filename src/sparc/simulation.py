@@ -214,12 +214,13 @@ class ShardStore:
 
     Shard ``i`` lives in ``directory / key / shard-{i:05d}.bin`` (checksummed, written atomically),
     where ``key`` is the digest of everything the shard's result depends on: the shard format
-    version and SPARC's version, the scenario's full description (:meth:`Scenario.to_dict`: its
-    fields, its system's and its agent model's parameters), the controller (its pickled state,
-    weights included, and its class-level parameters: :meth:`Controller.fingerprint`), the seed,
-    the number of episodes, the shard size and the recorded episodes. Change any of them and the
-    store misses. Code is named, not read: after editing a method's body, use a fresh directory.
-    A corrupt file is recomputed, never trusted.
+    version, SPARC's version and the digest of its sources (:func:`sparc._io.sources_digest`),
+    the scenario's full description (:meth:`Scenario.to_dict`: its fields, its system's and its
+    agent model's parameters), the controller (its pickled state, weights included, and its
+    class-level parameters: :meth:`Controller.fingerprint`), the seed, the number of episodes,
+    the shard size and the recorded episodes. Change any of them and the store misses. Your own
+    code is named, not read: after editing a method's body of your own model, use a fresh
+    directory. A corrupt file is recomputed, never trusted.
     """
 
     def __init__(self, directory, scenario: Scenario, controller: Controller, seed: int, episodes: int,
@@ -227,9 +228,9 @@ class ShardStore:
         from pathlib import Path
 
         from sparc import __version__
-        from sparc._io import digest
+        from sparc._io import digest, sources_digest
 
-        key = {"format": SHARD_VERSION, "sparc": __version__, "scenario": scenario.to_dict(),
+        key = {"format": SHARD_VERSION, "sparc": __version__, "sources": sources_digest(), "scenario": scenario.to_dict(),
                "controller": controller.fingerprint(), "seed": int(seed), "episodes": int(episodes),
                "shard_size": int(shard_size), "record": int(record)}
         self.directory = Path(directory) / digest(key)[:24]

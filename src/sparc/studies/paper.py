@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from sparc import __version__
-from sparc._io import jsonable, write_json, write_results
+from sparc._io import jsonable, sources_digest, write_json, write_results
 from sparc._validation import check_alpha, check_positive_int
 from sparc.closed_loop import ClosedLoopConfig
 from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator
@@ -309,7 +309,7 @@ def _evaluate(config: PaperStudyConfig, predictor, calibrators, timings: dict, o
                    for ctl, m, sim in zip(controllers, metrics, sims)]
     timings["evaluate"] = time.perf_counter() - start
     results = jsonable({
-        "sparc_version": __version__, "seed": config.seed, "episodes": config.episodes, "steps": scenario.steps,
+        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.seed, "episodes": config.episodes, "steps": scenario.steps,
         "scenario": scenario.to_dict(), "agent": scenario.agent.to_dict(), "config": config.to_dict(),
         "radius_m_per_s": {score: {str(a): calibrators[score].radius(a).tolist()
                                     for a in sorted(set(config.alphas) | set(config.alpha_sweep))}
@@ -417,7 +417,7 @@ def _save_fitted(config: PaperStudyConfig, out: Path, fitted: FittedSPARC) -> No
 
 def _load_fitted(config: PaperStudyConfig, out: Path) -> FittedSPARC | None:
     """The fit an earlier run of this config left in ``out`` (same scenario, collection, sizes,
-    training and seed), or None."""
+    training, seed and library sources), or None."""
     path = out / FITTED_FILE
     if not path.exists():
         return None
@@ -429,6 +429,9 @@ def _load_fitted(config: PaperStudyConfig, out: Path) -> FittedSPARC | None:
     collection = None if config.collection is None else jsonable(config.collection.to_dict())
     if (jsonable(fitted.config.to_dict()) != jsonable(config.fit_config().to_dict()) or fitted.collection != collection
             or not set(config.scores) <= set(fitted.calibrators)):
+        return None
+    if fitted.sources != sources_digest():
+        log.info("not reusing the fitted model in %s: other library sources made it", out)
         return None
     log.info("reusing the fitted model in %s", path)
     return fitted

@@ -57,7 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from sparc import __version__
-from sparc._io import atomic_write_text, jsonable, read_results, write_results
+from sparc._io import atomic_write_text, jsonable, read_results, sources_digest, write_results
 from sparc.errors import ConfigError, FileFormatError
 from sparc.studies.paper import PaperStudyConfig
 from sparc.studies.tables import csv_text, markdown, percent
@@ -331,7 +331,8 @@ def _run_task(config: PaperStudyConfig, run_dir: str) -> dict:
 
 
 def _stored(path: Path, spec: RunSpec) -> dict | None:
-    """The results already in ``path`` if they belong to ``spec`` (config and SPARC version), else None."""
+    """The results already in ``path`` if they belong to ``spec`` (config, SPARC version and
+    sources), else None."""
     try:
         doc = read_results(path)
     except FileNotFoundError:
@@ -341,10 +342,11 @@ def _stored(path: Path, spec: RunSpec) -> dict | None:
         return None
     doc = doc if isinstance(doc, dict) else {}
     stored = doc.get("config") if isinstance(doc.get("config"), dict) else {}
-    if (doc.get("sparc_version") == __version__ and _identity(stored) == _identity(spec.config.to_dict())
+    if (doc.get("sparc_version") == __version__ and doc.get("sparc_sources") == sources_digest()
+            and _identity(stored) == _identity(spec.config.to_dict())
             and (stored.get("figures") or not spec.config.figures)):
         return doc
-    log.warning("%s holds another config or SPARC version; running %s again", path, spec.name)
+    log.warning("%s holds another config or SPARC version or sources; running %s again", path, spec.name)
     return None
 
 
