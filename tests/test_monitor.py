@@ -68,3 +68,26 @@ def test_bad_input_is_refused_with_its_message(kwargs, message):
 def test_a_non_finite_score_is_refused():
     with pytest.raises(ValueError, match=re.escape("score must be finite; got nan")):
         ConformalTestMartingale([1.0]).update(float("nan"))
+
+
+def test_alarm_study_runs_on_a_fit_of_its_scenario_and_refuses_any_other(tmp_path):
+    """``sparc study alarm`` draws its null pool as the fit's data were collected: a fit made for
+    another pedestrian count, or on data collected at other speeds, is refused with the difference."""
+    from sparc.errors import FileFormatError
+    from sparc.mlp import TrainConfig
+    from sparc.studies import alarm, paper
+
+    config = paper.PaperStudyConfig.default(episodes=20, train_trajectories=30, val_trajectories=5, cal_trajectories=20,
+                                            horizon=3, alphas=(0.5,), train=TrainConfig(epochs=1), figures=False,
+                                            controllers=("reference",))
+    for profile in ("constant", "stop_and_go"):
+        paper.run_authors(config, counts=(1,), out=tmp_path / profile, closed_loop=False, collection_profile=profile)
+    fitted = tmp_path / "constant" / "authors_1" / "fitted.sparc"
+    doc = alarm.run(fitted, reference=20, stream=20, shift=20, runs=3)
+    assert len(doc["rows"]) == len(alarm.STATISTICS) * len(alarm.BETTINGS)
+    assert all(0 <= r["false_alarms"] <= 3 for r in doc["rows"])
+    with pytest.raises(FileFormatError, match="was fitted for another scenario .*pedestrians: stored 1 vs given 2"):
+        alarm.run(fitted, pedestrians=2, reference=20, stream=20, shift=20, runs=3)
+    with pytest.raises(FileFormatError, match="collected otherwise .*reference_profile: stored 'stop_and_go' vs the "
+                                              "study's 'constant'"):
+        alarm.run(tmp_path / "stop_and_go" / "authors_1" / "fitted.sparc", reference=20, stream=20, shift=20, runs=3)

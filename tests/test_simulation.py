@@ -15,7 +15,7 @@ from sparc.prediction import HistoryBuffer, history_windows
 from sparc.safety import SafetyFilter
 from sparc.scenarios import InitialState, Scenario, segment_distance
 from sparc.simulation import ShardStore, simulate
-from user_models import Cautious, OwnPartsCrosswalk, Walker, WalkerCrosswalk
+from user_models import Cautious, DriftingPedestrian, OwnPartsCrosswalk, StillPredictor, Walker, WalkerCrosswalk
 
 
 def test_reference_collides_about_as_often_as_in_the_paper(scenario):
@@ -110,6 +110,15 @@ def test_shard_store_misses_when_anything_the_shards_depend_on_changes(tmp_path,
     with monkeypatch.context() as m:  # the library's sources changed
         m.setattr(_io, "sources_digest", lambda: "edited")
         keys.append(key())
+    # a parameter of the user's own in a subclass of a library model, and in a user's predictor
+    # held by the library's controller (class-level)
+    keys += [key(scenario=CrosswalkScenario(agent_model=DriftingPedestrian(drift=d))) for d in (0.0, 0.5)]
+    sparc = lambda: SPARCController(StillPredictor(), np.ones(2), SafetyFilter(system=RoadVehicle1D(),  # noqa: E731
+                                                                                 d_safe=1.0), 0.1)
+    keys.append(key(controller=sparc()))
+    with monkeypatch.context() as m:
+        m.setattr(StillPredictor, "speed", 1.0)
+        keys.append(key(controller=sparc()))
     assert len(set(keys)) == len(keys)
 
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from sparc.agents import AgentModel
 from sparc.control import Action, Controller
+from sparc.models.pedestrians import CoupledGaussianPedestrian
 from sparc.models.scenarios import CrosswalkScenario
 from sparc.models.vehicles import RoadVehicle1D
 
@@ -55,3 +56,24 @@ class Cautious(Controller):
 
     def act(self, obs):
         return Action(u=self.gain * obs.u_ref)
+
+
+class DriftingPedestrian(CoupledGaussianPedestrian):
+    """The library's pedestrian with a parameter of the user's own, ``drift`` (m/s along the road)."""
+
+    def __init__(self, drift: float = 0.0, **kwargs):
+        super().__init__(**kwargs)
+        self.drift = drift
+
+    def sample_velocity(self, vehicle_position, vehicle_velocity, y, rng):
+        return super().sample_velocity(vehicle_position, vehicle_velocity, y, rng) + np.array([self.drift, 0.0])
+
+
+class StillPredictor:
+    """Predicts every agent at ``speed`` (a class-level parameter) along ``+y``: a user's predictor
+    held inside the library's controller."""
+
+    history, agents, speed = 1, 1, 0.0
+
+    def predict(self, windows):
+        return np.tile([0.0, self.speed], (len(windows), self.agents, 1))

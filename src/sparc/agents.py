@@ -67,4 +67,12 @@ class AgentModel(ABC):
         fitted models and simulation shards, which are reused only for an equal description."""
         return jsonable({"model": type(self).__name__, **parameters(self)})
 
+    def _description(self, **fields) -> dict:
+        """:meth:`to_dict` of a model that describes itself by ``fields`` (e.g. its config's, flat):
+        those, then every public parameter a subclass of yours adds, class-level or instance
+        (``config`` aside, which ``fields`` spell out), so that it too keys stored results."""
+        added = {name: value for name, value in parameters(self).items()
+                 if not name.startswith("_") and name != "config" and name not in fields}
+        return jsonable({"model": type(self).__name__, **fields, **added})
+
 

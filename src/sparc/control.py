@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from sparc._io import class_parameters
 from sparc._validation import as_array, check_alpha
 from sparc.conformal import BoxRegion, ConformalCalibrator, horizon_boxes
 from sparc.prediction import Predictor
@@ -76,16 +77,17 @@ class Controller(ABC):
 
     def fingerprint(self) -> str:
         """Digest of everything the controller's behaviour depends on: its pickled state and the
-        class-level parameters of your own classes (:func:`sparc._io.class_parameters`), the same
-        in every process (tensors by value: plain pickling names a tensor's storage by its
-        memory address)."""
+        class-level parameters (:func:`sparc._io.class_parameters`) of your own classes, of the
+        controller and of every object it holds (predictor, filter, system), the same in every
+        process (tensors by value: plain pickling names a tensor's storage by its memory address)."""
         import hashlib
         import io
 
-        from sparc._io import class_parameters
-
         buf = io.BytesIO()
-        _ContentPickler(buf).dump((self, class_parameters(type(self))))
+        pickler = _ContentPickler(buf)
+        pickler.dump(self)
+        classes = sorted(pickler.classes, key=lambda c: (c.__module__, c.__qualname__))
+        pickler.dump([(c.__module__, c.__qualname__, class_parameters(c)) for c in classes])
         return hashlib.sha256(buf.getvalue()).hexdigest()
 
     def describe(self) -> dict:
@@ -100,10 +102,22 @@ def _tensor_from(array):
 
 
 class _ContentPickler(pickle.Pickler):
-    """Pickles tensors as their values, so equal states give equal bytes in any process."""
+    """Pickles tensors as their values, so equal states give equal bytes in any process, and
+    collects in ``classes`` the classes of the objects it pickles that hold class-level parameters
+    of your own (:func:`sparc._io.class_parameters`)."""
+
+    def __init__(self, file):
+        super().__init__(file)
+        self.classes: set[type] = set()
+        self._checked: set[type] = set()
 
     def reducer_override(self, obj):
-        if type(obj).__module__.startswith("torch"):
+        cls = type(obj)
+        if cls not in self._checked:
+            self._checked.add(cls)
+            if class_parameters(cls):
+                self.classes.add(cls)
+        if cls.__module__.startswith("torch"):
             import torch
 
             if isinstance(obj, torch.Tensor):

@@ -8,7 +8,6 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from sparc._compiled import kernel
-from sparc._io import jsonable
 from sparc.agents import AgentModel
 from sparc.errors import ConfigError, ShapeError
 
@@ -104,9 +103,8 @@ class CoupledGaussianPedestrian(AgentModel):
         return velocity
 
     def to_dict(self) -> dict:
-        return jsonable({"model": type(self).__name__, **asdict(self.config),
-                         "crosswalk_centre": self.crosswalk_centre, "crosswalk_width": self.crosswalk_width,
-                         "vehicle_speed_max": self.vehicle_speed_max})
+        return self._description(**asdict(self.config), crosswalk_centre=self.crosswalk_centre,
+                                 crosswalk_width=self.crosswalk_width, vehicle_speed_max=self.vehicle_speed_max)
 
 
 @kernel

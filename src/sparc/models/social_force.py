@@ -72,7 +72,6 @@ from typing import NamedTuple
 import numpy as np
 
 from sparc._compiled import kernel
-from sparc._io import jsonable
 from sparc._numerics import norm2d
 from sparc._validation import as_array
 from sparc.agents import AgentModel
@@ -794,7 +793,7 @@ class SocialForcePedestrian(AgentModel):
         return velocity, velocity
 
     def to_dict(self) -> dict:
-        return jsonable({"model": type(self).__name__, "revision": self.revision, **asdict(self.config)})
+        return self._description(revision=self.revision, **asdict(self.config))
 
 
 # ---------------------------------------------------------------------------------------------

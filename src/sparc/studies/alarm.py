@@ -28,8 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sparc._io import differences, jsonable
 from sparc.closed_loop import closed_loop_residuals
 from sparc.control import ReferenceController
+from sparc.errors import FileFormatError
 from sparc.metrics import clopper_pearson
 from sparc.models.scenarios import AuthorsScenario
 from sparc.monitor import BETTINGS, first_alarm
@@ -69,7 +71,12 @@ def run(fitted_path, *, pedestrians: int = 1, reference: int = 1000, stream: int
     """False-alarm rate and detection delay of every betting function and statistic (module docstring)."""
     scenario = AuthorsScenario(pedestrians=pedestrians)
     collection = dataclasses.replace(scenario, reference_speed=None)
-    fitted = FittedSPARC.load(fitted_path)
+    fitted = FittedSPARC.load(fitted_path, scenario=scenario)
+    if fitted.collection != jsonable(collection.to_dict()):  # the null pool is drawn as its data were
+        diffs = "; ".join(f"{k}: stored {a!r} vs the study's {b!r}"
+                          for k, a, b in differences(fitted.collection or fitted.scenario, jsonable(collection.to_dict())))
+        raise FileFormatError(f"{fitted_path} was fitted on data collected otherwise than at the calibration speeds of "
+                              f"the alarm study ({diffs})")
     seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(3)]
     log.info("null pool: %d episodes at the calibration's speeds", reference + stream)
     pool = _statistics(collection, fitted, ReferenceController(), reference + stream, seeds[0], executor)
