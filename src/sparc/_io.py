@@ -138,12 +138,14 @@ def sources_digest(root: Path = _PACKAGE) -> str:
     return digest.hexdigest()
 
 
-_LIBRARY_MODULES = ("sparc", "builtins", "abc")
+#: packages whose classes are not "yours": this one, Python's and the libraries SPARC's objects build on
+_LIBRARY_MODULES = ("sparc", "builtins", "abc", "typing", "numpy", "torch", "numba", "daqp")
 
 
 def class_parameters(cls: type) -> dict:
-    """Data attributes that the classes of ``cls``'s MRO outside this package define at class level
-    (a user's ``sigma = 0.3``), base classes first; no methods, properties or ``_private`` names."""
+    """Data attributes that the classes of ``cls``'s MRO outside this package and the libraries it
+    builds on define at class level (a user's ``sigma = 0.3``), base classes first; no methods,
+    properties or ``_private`` names."""
     out = {}
     for base in reversed(cls.__mro__):
         if base.__module__.partition(".")[0] in _LIBRARY_MODULES:

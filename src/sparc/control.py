@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sparc._io import class_parameters
+from sparc._io import class_parameters, describe, digest
 from sparc._validation import as_array, check_alpha
 from sparc.conformal import BoxRegion, ConformalCalibrator, horizon_boxes
 from sparc.prediction import Predictor
@@ -87,7 +87,7 @@ class Controller(ABC):
         pickler = _ContentPickler(buf)
         pickler.dump(self)
         classes = sorted(pickler.classes, key=lambda c: (c.__module__, c.__qualname__))
-        pickler.dump([(c.__module__, c.__qualname__, class_parameters(c)) for c in classes])
+        pickler.dump(digest([(c.__module__, c.__qualname__, describe(class_parameters(c))) for c in classes]))
         return hashlib.sha256(buf.getvalue()).hexdigest()
 
     def describe(self) -> dict:
