@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numba
 import pytest
 
 from sparc import _compiled, _io
@@ -24,23 +25,29 @@ def _copy_package(tmp_path: Path) -> Path:
 
 def test_the_digest_changes_with_any_file_and_only_then(tmp_path):
     root = _copy_package(tmp_path) / "sparc"
-    before = _io.sources_digest.__wrapped__(root)
-    assert _io.sources_digest.__wrapped__(root) == before
+
+    def fresh():  # as a new process computes it (the file list is kept for the process's life)
+        _io._source_files.cache_clear()
+        return _io.sources_digest(root)
+
+    before = fresh()
+    assert fresh() == before == _io.sources_digest(root)
     (root / "__pycache__").mkdir()
-    (root / "__pycache__" / "x.nbi").write_bytes(b"cache files are not sources")
-    assert _io.sources_digest.__wrapped__(root) == before
+    (root / "__pycache__" / "x.py").write_bytes(b"cache files are not sources")
+    assert fresh() == before
     edited = root / "models" / "vehicles.py"
     edited.write_text(edited.read_text() + "\n")
-    assert _io.sources_digest.__wrapped__(root) != before
+    assert _io.sources_digest(root) != before  # an edit within a session is seen at once
     edited.write_text(edited.read_text()[:-1])
-    assert _io.sources_digest.__wrapped__(root) == before
+    assert _io.sources_digest(root) == before
     (root / "extra.py").write_text("")
-    assert _io.sources_digest.__wrapped__(root) != before
+    assert fresh() != before
     (root / "extra.py").rename(root / "models" / "extra.py")  # a path is part of the digest
-    moved = _io.sources_digest.__wrapped__(root)
-    assert moved != before and moved != _io.sources_digest.__wrapped__(root.parent)
+    moved = fresh()
+    assert moved != before and moved != _io.sources_digest(root.parent)
 
 
+@pytest.mark.skipif(numba.config.DISABLE_JIT, reason="NUMBA_DISABLE_JIT=1: no kernels, plain functions")
 @pytest.mark.parametrize("module", ["sparc._numerics", "sparc.conformal", "sparc.safety", "sparc.metrics",
                                     "sparc.prediction", "sparc.data", "sparc.scenarios",
                                     "sparc.models.social_force", "sparc.models.pedestrians"])
@@ -49,7 +56,7 @@ def test_every_kernel_is_stamped_with_the_package_digest(module):
                    if hasattr(f, "py_func") and f.py_func.__module__ == module]
     assert dispatchers, f"{module} has no kernels"
     for dispatcher in dispatchers:
-        assert dispatcher._cache._impl.locator.get_source_stamp() == _io.sources_digest(), dispatcher
+        assert dispatcher._cache._cache_file._source_stamp[1] == _io.sources_digest(), dispatcher
 
 
 _PROBE = """

@@ -15,7 +15,7 @@ from sparc.prediction import HistoryBuffer, history_windows
 from sparc.safety import SafetyFilter
 from sparc.scenarios import InitialState, Scenario, segment_distance
 from sparc.simulation import ShardStore, simulate
-from user_models import Cautious, DriftingPedestrian, OwnPartsCrosswalk, StillPredictor, Walker, WalkerCrosswalk
+from user_models import Cautious, DriftingPedestrian, Logged, OwnPartsCrosswalk, StillPredictor, Walker, WalkerCrosswalk
 
 
 def test_reference_collides_about_as_often_as_in_the_paper(scenario):
@@ -120,6 +120,16 @@ def test_shard_store_misses_when_anything_the_shards_depend_on_changes(tmp_path,
         m.setattr(StillPredictor, "speed", 1.0)
         keys.append(key(controller=sparc()))
     assert len(set(keys)) == len(keys)
+
+
+def test_a_controllers_fingerprint_sees_sets_and_not_the_standard_librarys_state(monkeypatch):
+    import logging
+
+    before = Logged().fingerprint()
+    logging.getLogger("sparc.test.another").addHandler(logging.NullHandler())
+    assert Logged().fingerprint() == before
+    monkeypatch.setattr(Logged, "lanes", {1, 3})
+    assert Logged().fingerprint() != before
 
 
 def test_stored_shards_are_not_reused_after_the_pedestrian_model_changed(tmp_path, monkeypatch):

@@ -1,5 +1,6 @@
 """A user's own pedestrian model, controller and scenarios, shared by the store-key tests."""
 
+import logging
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -77,3 +78,12 @@ class StillPredictor:
 
     def predict(self, windows):
         return np.tile([0.0, self.speed], (len(windows), self.agents, 1))
+
+
+class Logged(Cautious):
+    """:class:`Cautious` with a set of class-level ``lanes`` and a logger of its own."""
+
+    lanes = {1, 2}  # described sorted: the same in every process whatever the hash seed
+
+    def __init__(self):
+        self.log = logging.getLogger("sparc.test")  # Logger.manager holds every logger of the process

@@ -7,6 +7,7 @@ import functools
 import hashlib
 import json
 import os
+import sys
 import tempfile
 import types
 from pathlib import Path
@@ -17,9 +18,9 @@ from sparc.errors import FileFormatError
 
 RESULTS_VERSION = 1
 
-__all__ = ["write_results", "read_results", "atomic_write_bytes", "atomic_write_text", "write_json", "write_checked", "read_checked",
-           "write_checked_json", "read_checked_json", "describe", "differences", "parameters", "class_parameters", "digest",
-           "sources_digest"]
+__all__ = ["write_results", "read_results", "atomic_write_bytes", "atomic_write_text", "write_json", "write_checked",
+           "read_checked", "write_checked_json", "read_checked_json", "describe", "differences", "parameters",
+           "class_parameters", "digest", "sources_digest"]
 
 
 def _umask() -> int:
@@ -127,19 +128,43 @@ def digest(content) -> str:
 _PACKAGE = Path(__file__).resolve().parent
 
 
-@functools.lru_cache(maxsize=None)
 def sources_digest(root: Path = _PACKAGE) -> str:
     """SHA-256 over the relative path and the bytes of every ``*.py`` file under ``root`` (by
-    default the package's sources): the library code a stored result was made by."""
+    default the package's sources): the library code a stored result was made by. Recomputed when
+    a file's size or time stamp changes (an edit in a long-lived session); for a package imported
+    from a zip archive, the digest of the archive."""
+    stamps = []
+    for path, name in _source_files(root):
+        stat = path.stat()
+        stamps.append((path, name, stat.st_mtime_ns, stat.st_size))
+    return _digest_of(tuple(stamps))
+
+
+@functools.lru_cache(maxsize=None)
+def _source_files(root: Path) -> tuple[tuple[Path, str], ...]:
+    """``(path, name)`` of the ``*.py`` files under ``root``, ``__pycache__`` skipped, or of the zip
+    archive ``root`` lies in."""
+    if not root.is_dir():
+        archive = next(p for p in root.parents if p.is_file())
+        return ((archive, archive.name),)
+    files = []
+    for directory, subdirectories, names in os.walk(root):
+        subdirectories[:] = sorted(d for d in subdirectories if d != "__pycache__")
+        files += [Path(directory, n) for n in names if n.endswith(".py")]
+    return tuple((path, path.relative_to(root).as_posix()) for path in sorted(files))
+
+
+@functools.lru_cache(maxsize=8)
+def _digest_of(stamps: tuple) -> str:
     digest = hashlib.sha256()
-    for path in sorted(root.rglob("*.py")):
-        digest.update(path.relative_to(root).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
+    for path, name, _, _ in stamps:
+        digest.update(name.encode() + b"\0" + path.read_bytes() + b"\0")
     return digest.hexdigest()
 
 
-#: packages whose classes are not "yours": this one, Python's and the libraries SPARC's objects build on
-_LIBRARY_MODULES = ("sparc", "builtins", "abc", "typing", "numpy", "torch", "numba", "daqp")
+#: packages whose classes are not "yours": this one, Python's standard library and the libraries
+#: SPARC's objects build on
+_LIBRARY_MODULES = frozenset(("sparc", "numpy", "torch", "numba", "daqp", *sys.stdlib_module_names))
 
 
 def class_parameters(cls: type) -> dict:
@@ -171,10 +196,11 @@ def describe(obj, _path: tuple = ()):
     """A JSON-serialisable description of ``obj`` with every parameter it holds, for keys and stored configs.
 
     ``None``, booleans, numbers and strings as they are; arrays and tensors as nested lists; lists,
-    tuples and dicts item by item; an object with a ``to_dict`` method (scenarios, agent models) as
-    its ``to_dict()``; a function or class by its qualified name; any other object as
-    ``{"class": qualified name, **parameters(obj)}``. Code is named, not read: editing a method's
-    body or a function's changes no description.
+    tuples and dicts item by item, sets sorted; an object with a ``to_dict`` method (scenarios, agent
+    models) as its ``to_dict()``; a function or class by its qualified name; any other object as
+    ``{"class": qualified name, **parameters(obj)}``, or, if it holds no attributes (a ``Path``, a
+    ``timedelta``, a complex number), with its ``repr``. Code is named, not read: editing a
+    method's body or a function's changes no description.
 
     >>> from sparc.models.vehicles import RoadVehicle1D
     >>> describe(RoadVehicle1D(speed_max=10.0))
@@ -193,11 +219,16 @@ def describe(obj, _path: tuple = ()):
         return [describe(v, path) for v in obj]
     if isinstance(obj, dict):
         return {str(k): describe(v, path) for k, v in obj.items()}
+    if isinstance(obj, (set, frozenset)):
+        return sorted((describe(v, path) for v in obj), key=_canonical)
     if isinstance(obj, (type, types.FunctionType, types.BuiltinFunctionType, types.MethodType)):
         return f"{obj.__module__}.{obj.__qualname__}"
     if callable(getattr(obj, "to_dict", None)):
         return jsonable(obj.to_dict())
-    return {"class": f"{type(obj).__module__}.{type(obj).__qualname__}", **parameters(obj, _path)}
+    described = {"class": f"{type(obj).__module__}.{type(obj).__qualname__}", **parameters(obj, _path)}
+    if len(described) == 1 and not hasattr(obj, "__dict__") and type(obj).__repr__ is not object.__repr__:
+        described["repr"] = repr(obj)
+    return described
 
 
 def write_results(path, results: dict) -> Path:

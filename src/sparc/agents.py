@@ -13,7 +13,7 @@ from abc import ABC
 
 import numpy as np
 
-from sparc._io import jsonable, parameters
+from sparc._io import class_parameters, describe, jsonable, parameters
 
 __all__ = ["AgentModel"]
 
@@ -70,9 +70,10 @@ class AgentModel(ABC):
     def _description(self, **fields) -> dict:
         """:meth:`to_dict` of a model that describes itself by ``fields`` (e.g. its config's, flat):
         those, then every public parameter a subclass of yours adds, class-level or instance
-        (``config`` aside, which ``fields`` spell out), so that it too keys stored results."""
-        added = {name: value for name, value in parameters(self).items()
+        (``config`` aside, which ``fields`` spell out; a name of ``fields`` keeps its value there),
+        so that it too keys stored results."""
+        added = {name: value for name, value in {**class_parameters(type(self)), **vars(self)}.items()
                  if not name.startswith("_") and name != "config" and name not in fields}
-        return jsonable({"model": type(self).__name__, **fields, **added})
+        return jsonable({"model": type(self).__name__, **fields, **describe(added)})
 
 

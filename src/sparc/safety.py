@@ -359,7 +359,8 @@ class SafetyFilter:
     inside the margin) get ``system.fallback_control(x)`` (for the vehicle: brake to a stop) and
     are flagged: the guarantee is void there. So do faulty steps, whose inputs are not finite
     (a predictor returning NaN, a missing observation, a non-finite reference): the output is
-    always finite and within the input bounds.
+    always finite and within the input bounds. ``fallback_control`` is called only in a step
+    where some episode needs it (and once at construction, to check its shape).
     """
 
     system: ControlAffineSystem
