@@ -59,7 +59,7 @@ log = logging.getLogger("benchmarks")
 GROUPS = {
     "throughput": ("closed_loop_throughput", "mlp_forward_throughput", "mlp_forward_peak_share",
                    "closed_loop_throughput_serial"),
-    "qp": ("qp_closed_loop_speedup", "qp_filter_speedup", "qp_control_max_abs_diff"),
+    "qp": ("qp_closed_loop_speedup", "qp_filter_speedup", "qp_filter_speedup_replayed", "qp_control_max_abs_diff"),
     "training": ("training_wall_time", "training_wall_time_batch1024", "training_wall_time_2threads"),
     "end_to_end": ("reproduce_full_wall_time", "reproduce_full_peak_memory"),
     "scaling": ("scaling_exponent", "scaling_exponent_large", "scaling_peak_memory"),
@@ -375,10 +375,20 @@ def bench_qp(cfg: BenchConfig, setup: Setup) -> list[dict]:
     kept = _TimedFilter(filters["auto"], keep=True)
     simulate(sc, setup.controller(kept), episodes=n, seed=7, shard_size=max(n, cfg.shard))
     same_obs_diff, feasible_disagree = 0.0, 0
-    for x, u_ref, centre, half, u, feasible in kept.calls:
-        other = filters["daqp"](x, u_ref, BoxRegion(centre, half))
+    calls = [(x, u_ref, BoxRegion(centre, half)) for x, u_ref, centre, half, _, _ in kept.calls]
+    for (x, u_ref, region), (*_, u, feasible) in zip(calls, kept.calls):
+        other = filters["daqp"](x, u_ref, region)
         same_obs_diff = max(same_obs_diff, float(np.max(np.abs(other.u - u))))
         feasible_disagree += int(np.sum(other.feasible != feasible))
+    # the recorded calls again, one after the other outside the loop (caches warm between calls)
+    replay_s = {b: [] for b in filters}
+    for _ in range(cfg.repeats):
+        for b, filt in filters.items():
+            start = time.perf_counter()
+            for x, u_ref, region in calls:
+                filt(x, u_ref, region)
+            replay_s[b].append(time.perf_counter() - start)
+    replay_ratios = [d / e for d, e in zip(replay_s["daqp"], replay_s["auto"])]
     if closed_loop_diff <= 1e-8:
         method, diff = "closed-loop trajectories (record=all episodes), step by step", closed_loop_diff
     else:
@@ -402,6 +412,12 @@ def bench_qp(cfg: BenchConfig, setup: Setup) -> list[dict]:
                target="ratio (median over repeats) >= 100", met=bool(_median(filter_ratios) >= 100),
                ratios=filter_ratios, daqp_steps_per_s=steps / daqp_f,
                note="time inside SafetyFilter.__call__ in the same closed-loop runs", **ctx),
+        figure("qp_filter_speedup_replayed", steps / _median(replay_s["auto"]), "episode-steps/s",
+               compared_to="daqp per episode-step (the recorded filter calls replayed)",
+               ratio=_median(replay_ratios), ratios=replay_ratios,
+               daqp_steps_per_s=steps / _median(replay_s["daqp"]),
+               note="the closed loop's filter inputs called again one after the other, outside the loop: the "
+                    "filter's own cost without the loop's cache traffic between calls", **ctx),
         figure("qp_control_max_abs_diff", diff, "m/s", target="value <= 1e-8", met=bool(diff <= 1e-8),
                method=method, closed_loop_max_abs_diff=closed_loop_diff,
                same_observations_max_abs_diff=same_obs_diff, feasibility_disagreements=feasible_disagree,

@@ -13,7 +13,7 @@ RUN = Path(__file__).resolve().parents[1] / "benchmarks" / "run.py"
 
 FIGURES = {
     "closed_loop_throughput", "mlp_forward_throughput", "mlp_forward_peak_share", "closed_loop_throughput_serial",
-    "qp_closed_loop_speedup", "qp_filter_speedup", "qp_control_max_abs_diff",
+    "qp_closed_loop_speedup", "qp_filter_speedup", "qp_filter_speedup_replayed", "qp_control_max_abs_diff",
     "training_wall_time", "training_wall_time_batch1024", "training_wall_time_2threads",
     "reproduce_full_wall_time", "reproduce_full_peak_memory",
     "scaling_exponent", "scaling_exponent_large", "scaling_peak_memory",
