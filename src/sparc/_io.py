@@ -144,9 +144,9 @@ def sources_digest(root: Path = _PACKAGE) -> str:
 def _source_files(root: Path) -> tuple[tuple[Path, str], ...]:
     """``(path, name)`` of the ``*.py`` files under ``root``, ``__pycache__`` skipped, or of the zip
     archive ``root`` lies in."""
-    if not root.is_dir():
-        archive = next(p for p in root.parents if p.is_file())
-        return ((archive, archive.name),)
+    if not root.is_dir():  # in an archive, or frozen into an executable (no sources: one digest)
+        archive = next((p for p in root.parents if p.is_file()), None)
+        return () if archive is None else ((archive, archive.name),)
     files = []
     for directory, subdirectories, names in os.walk(root):
         subdirectories[:] = sorted(d for d in subdirectories if d != "__pycache__")

@@ -230,9 +230,9 @@ class ShardStore:
         from sparc import __version__
         from sparc._io import digest, sources_digest
 
-        key = {"format": SHARD_VERSION, "sparc": __version__, "sources": sources_digest(), "scenario": scenario.to_dict(),
-               "controller": controller.fingerprint(), "seed": int(seed), "episodes": int(episodes),
-               "shard_size": int(shard_size), "record": int(record)}
+        key = {"format": SHARD_VERSION, "sparc": __version__, "sources": sources_digest(),
+               "scenario": scenario.to_dict(), "controller": controller.fingerprint(), "seed": int(seed),
+               "episodes": int(episodes), "shard_size": int(shard_size), "record": int(record)}
         self.directory = Path(directory) / digest(key)[:24]
 
     def _path(self, index: int):

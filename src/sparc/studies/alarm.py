@@ -73,8 +73,8 @@ def run(fitted_path, *, pedestrians: int = 1, reference: int = 1000, stream: int
     collection = dataclasses.replace(scenario, reference_speed=None)
     fitted = FittedSPARC.load(fitted_path, scenario=scenario)
     if fitted.collection != jsonable(collection.to_dict()):  # the null pool is drawn as its data were
-        diffs = "; ".join(f"{k}: stored {a!r} vs the study's {b!r}"
-                          for k, a, b in differences(fitted.collection or fitted.scenario, jsonable(collection.to_dict())))
+        stored, wanted = fitted.collection or fitted.scenario, jsonable(collection.to_dict())
+        diffs = "; ".join(f"{k}: stored {a!r} vs the study's {b!r}" for k, a, b in differences(stored, wanted))
         raise FileFormatError(f"{fitted_path} was fitted on data collected otherwise than at the calibration speeds of "
                               f"the alarm study ({diffs})")
     seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(3)]

@@ -657,7 +657,8 @@ def run(config: GuaranteeStudyConfig = GuaranteeStudyConfig(), out: str | Path |
     radii = {key: np.asarray(cal.radius(alpha)).tolist() for key, cal in
              ((f"{p}/{kind}/{s}", c) for (p, kind, s), c in study.calibrators.items())}
     results = jsonable({
-        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": paper.seed, "episodes": episodes, "sweep_episodes": sweep_episodes,
+        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": paper.seed, "episodes": episodes,
+        "sweep_episodes": sweep_episodes,
         "steps": scenario.steps, "alpha": alpha, "scenario": scenario.to_dict(), "agent": scenario.agent.to_dict(),
         "config": config.to_dict(), "calibration_trajectories": paper.cal_trajectories,
         "radius_m_per_s": radii, "reach_v_max_m_per_s": study.reach_v_max.tolist(),

@@ -309,7 +309,8 @@ def _evaluate(config: PaperStudyConfig, predictor, calibrators, timings: dict, o
                    for ctl, m, sim in zip(controllers, metrics, sims)]
     timings["evaluate"] = time.perf_counter() - start
     results = jsonable({
-        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.seed, "episodes": config.episodes, "steps": scenario.steps,
+        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.seed,
+        "episodes": config.episodes, "steps": scenario.steps,
         "scenario": scenario.to_dict(), "agent": scenario.agent.to_dict(), "config": config.to_dict(),
         "radius_m_per_s": {score: {str(a): calibrators[score].radius(a).tolist()
                                     for a in sorted(set(config.alphas) | set(config.alpha_sweep))}

@@ -222,7 +222,8 @@ class RealStudyResult:
         from sparc import __version__
         from sparc._io import sources_digest
 
-        return _jsonable({"sparc_version": __version__, "sparc_sources": sources_digest(), "config": self.config.to_dict(), "errors": self.errors,
+        return _jsonable({"sparc_version": __version__, "sparc_sources": sources_digest(),
+                          "config": self.config.to_dict(), "errors": self.errors,
                           "differences": self.differences, "regions": self.regions, "aci": self.aci,
                           "folds": self.folds, "timings_s": self.timings_s})
 

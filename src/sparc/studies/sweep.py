@@ -36,7 +36,8 @@ Output in ``out_dir``: ``runs/<slug>-<hash>/`` per run (everything ``experiments
 ``results.json`` among them; the hash is of the run's config, so the same run has the same
 directory in every sweep), ``sweep_table.md`` and ``sweep_table.csv`` (a row per run and
 controller) and ``sweep_collision.png``. A run whose ``results.json`` already holds its config,
-made by this SPARC version and sources (:func:`sparc._io.sources_digest`), is skipped, so a re-submitted sweep runs only what is missing.
+made by this SPARC version and sources (:func:`sparc._io.sources_digest`), is skipped, so a
+re-submitted sweep runs only what is missing.
 """
 
 from __future__ import annotations
