@@ -41,10 +41,10 @@ def test_the_digest_changes_with_any_file_and_only_then(tmp_path):
     edited.write_text(edited.read_text()[:-1])
     assert _io.sources_digest(root) == before
     (root / "extra.py").write_text("")
-    assert fresh() != before
+    added = fresh()
+    assert added != before
     (root / "extra.py").rename(root / "models" / "extra.py")  # a path is part of the digest
-    moved = fresh()
-    assert moved != before and moved != _io.sources_digest(root.parent)
+    assert fresh() not in (before, added)
 
 
 @pytest.mark.skipif(numba.config.DISABLE_JIT, reason="NUMBA_DISABLE_JIT=1: no kernels, plain functions")
