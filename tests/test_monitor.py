@@ -84,8 +84,9 @@ def test_alarm_study_runs_on_a_fit_of_its_scenario_and_refuses_any_other(tmp_pat
         paper.run_authors(config, counts=(1,), out=tmp_path / profile, closed_loop=False, collection_profile=profile)
     fitted = tmp_path / "constant" / "authors_1" / "fitted.sparc"
     doc = alarm.run(fitted, reference=20, stream=20, shift=20, runs=3)
-    assert len(doc["rows"]) == len(alarm.STATISTICS) * len(alarm.BETTINGS)
-    assert all(0 <= r["false_alarms"] <= 3 for r in doc["rows"])
+    assert [(r["statistic"], r["betting"]) for r in doc["rows"]] == [(s, b) for s in alarm.STATISTICS
+                                                                      for b in alarm.BETTINGS]
+    assert all(r["runs"] == 3 and r["stream_episodes"] == 20 for r in doc["rows"])
     with pytest.raises(FileFormatError, match="was fitted for another scenario .*pedestrians: stored 1 vs given 2"):
         alarm.run(fitted, pedestrians=2, reference=20, stream=20, shift=20, runs=3)
     with pytest.raises(FileFormatError, match="collected otherwise .*reference_profile: stored 'stop_and_go' vs the "
