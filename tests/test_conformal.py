@@ -142,6 +142,20 @@ def test_box_region_contains_and_distance():
         np.testing.assert_allclose(fd[:, 0], g[:, 0, j], atol=1e-6)
 
 
+def test_a_box_region_is_read_only_and_leaves_the_callers_arrays_writable():
+    """Its bounds are cached and its shapes checked once: neither may go stale."""
+    centre, half = np.zeros((2, 1, 2)), np.ones(2)
+    region = BoxRegion(centre, half)
+    np.testing.assert_array_equal(region.lower, -np.ones((2, 1, 2)))
+    with pytest.raises(AttributeError, match="a BoxRegion is read-only .* an assignment to 'centre'"):
+        region.centre = np.ones((2, 1, 2))
+    with pytest.raises(ValueError, match="read-only"):
+        region.centre[0, 0, 0] = 5.0
+    with pytest.raises(ValueError, match="read-only"):
+        region.half_width[0] = 5.0
+    assert centre.flags.writeable and half.flags.writeable  # the caller's own arrays
+
+
 def test_infinite_region_covers_the_plane():
     region = BoxRegion(np.zeros((2, 1, 2)), np.array([np.inf, np.inf]))
     assert region.contains(np.array([[[1e9, -1e9]], [[0.0, 0.0]]])).all()

@@ -480,12 +480,16 @@ class BoxRegion:
     """Axis-aligned boxes ``[centre - half_width, centre + half_width]`` in the plane.
 
     ``centre: (batch, N, 2)``; ``half_width`` broadcasts against it (e.g. ``(2,)``) and may be
-    ``inf`` (the whole plane).
+    ``inf`` (the whole plane). Read-only, as checked at construction: it holds read-only views of
+    the arrays given (no copy; those stay writable, and writing into them changes the region's
+    boxes but not its cached ``lower`` and ``upper``): for other boxes make a new region.
     """
 
     def __init__(self, centre, half_width):
-        self.centre = np.asarray(centre, dtype=float)
-        self.half_width = np.asarray(half_width, dtype=float)
+        for name, value in (("centre", centre), ("half_width", half_width)):
+            view = np.asarray(value, dtype=float).view()
+            view.flags.writeable = False
+            object.__setattr__(self, name, view)
         if np.any(self.half_width < 0) or np.any(np.isnan(self.half_width)):
             raise ValueError(f"half_width must be >= 0; got {self.half_width}")
         try:
@@ -495,6 +499,10 @@ class BoxRegion:
         if not fits or self.centre.ndim < 1 or self.centre.shape[-1] != 2:
             raise ShapeError(f"half_width must broadcast to the shape of centre (..., 2) = {self.centre.shape}; "
                              f"got half_width {self.half_width.shape}")
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"a BoxRegion is read-only (its checks and bounds were made for its arrays); got "
+                             f"an assignment to {name!r}: make a new BoxRegion")
 
     @functools.cached_property
     def lower(self) -> np.ndarray:
