@@ -180,16 +180,17 @@ def class_parameters(cls: type) -> dict:
     return out
 
 
-def parameters(obj, _path: tuple = ()) -> dict:
+def parameters(obj, _path: tuple = (), *, keep=None) -> dict:
     """Every parameter ``obj`` holds, described (:func:`describe`): :func:`class_parameters` of its
-    class, overridden by its dataclass fields or, for other objects, its instance attributes."""
+    class, overridden by its dataclass fields or, for other objects, its instance attributes; with
+    ``keep``, only the names for which ``keep(name)`` is true (the others are not described)."""
     values = class_parameters(type(obj))
     if dataclasses.is_dataclass(obj):
         values.update({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)})
     else:
         values.update(getattr(obj, "__dict__", {}))
     path = _path + (id(obj),)
-    return {name: describe(value, path) for name, value in values.items()}
+    return {name: describe(value, path) for name, value in values.items() if keep is None or keep(name)}
 
 
 def describe(obj, _path: tuple = ()):

@@ -13,7 +13,7 @@ from abc import ABC
 
 import numpy as np
 
-from sparc._io import class_parameters, describe, jsonable, parameters
+from sparc._io import jsonable, parameters
 
 __all__ = ["AgentModel"]
 
@@ -72,8 +72,7 @@ class AgentModel(ABC):
         those, then every public parameter a subclass of yours adds, class-level or instance
         (``config`` aside, which ``fields`` spell out; a name of ``fields`` keeps its value there),
         so that it too keys stored results."""
-        added = {name: value for name, value in {**class_parameters(type(self)), **vars(self)}.items()
-                 if not name.startswith("_") and name != "config" and name not in fields}
-        return jsonable({"model": type(self).__name__, **fields, **describe(added)})
+        added = parameters(self, keep=lambda name: not name.startswith("_") and name != "config" and name not in fields)
+        return jsonable({"model": type(self).__name__, **fields, **added})
 
 

@@ -307,6 +307,13 @@ def _changed(u, u_ref, lower, upper) -> np.ndarray:
     return np.abs(u - np.clip(u_ref, lower, upper)) > FEASIBILITY_TOLERANCE * (1.0 + np.abs(u))
 
 
+def _check_filtered_system(system: ControlAffineSystem) -> None:
+    """What both filters' kernels read without bounds checks: the bounds ``(m,)`` and the
+    fallback's ``(batch, m)``, checked once at construction (before a step needs the fallback)."""
+    check_bounds(system)
+    _fallback(system, np.zeros((3, system.state_dim)))
+
+
 def _fallback(system: ControlAffineSystem, x: np.ndarray) -> np.ndarray:
     """``system.fallback_control(x)`` at ``x: (batch, n)`` with non-finite entries as 0, ``(batch, m)``."""
     fallback = np.asarray(system.fallback_control(np.where(np.isfinite(x), x, 0.0)), dtype=float)
@@ -377,8 +384,7 @@ class SafetyFilter:
         check_positive(self.gamma2, "gamma2")
         check_choice(self.backend, "backend", ("auto", "exact", "daqp"))
         check_choice(self.relative_degree, "relative_degree", (1, 2))
-        check_bounds(self.system)
-        _fallback(self.system, np.zeros((3, self.system.state_dim)))  # its shape, before a step needs it
+        _check_filtered_system(self.system)
         if self.barrier is not None:
             if self.relative_degree != 1:
                 raise ValueError("a user barrier needs relative_degree=1 (the second-order constraint needs the "
@@ -776,8 +782,7 @@ class PathFilter:
 
     def __post_init__(self):
         check_positive(self.d_safe, "d_safe", allow_zero=True)
-        check_bounds(self.system)
-        _fallback(self.system, np.zeros((3, self.system.state_dim)))  # its shape, before a step needs it
+        _check_filtered_system(self.system)
         if self.system.input_dim != 1:
             raise ValueError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
                              f"input_dim={self.system.input_dim}")
