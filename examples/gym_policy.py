@@ -39,7 +39,7 @@ def sparc_controller(scenario: CrosswalkScenario, *, small: bool, seed: int, alp
     fitted = fit(scenario, FitConfig(train_trajectories=n_train, val_trajectories=n_train // 10,
                                      cal_trajectories=n_cal, train=TrainConfig(epochs=epochs), seed=seed))
     safety_filter = SafetyFilter(system=scenario.system, d_safe=scenario.d_safe, gamma=1.0)
-    return fitted.controller("joint", alpha, safety_filter, scenario.dt)
+    return fitted.controller("joint", alpha, safety_filter)
 
 
 def run(*, small: bool, seed: int = 0, alpha: float = 0.15) -> dict:

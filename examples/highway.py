@@ -379,7 +379,7 @@ def run(*, small: bool = False, seed: int = 0, agents: int = 5, alpha: float = A
     fitted = fit(scenario, config, data=data)
     fit_seconds = time.perf_counter() - start
     safety_filter = SafetyFilter(system=EGO, d_safe=D_SAFE, gamma=1.0, relative_degree=2, gamma2=1.0)
-    controller = fitted.controller("joint", alpha, safety_filter, scenario.dt)
+    controller = fitted.controller("joint", alpha, safety_filter)
 
     seeds = [int(s) for s in np.random.default_rng(eval_seq).integers(2**31, size=sizes.episodes)]
     alone, behind = NearestVehicles(agents), NearestVehicles(agents)

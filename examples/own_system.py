@@ -118,7 +118,7 @@ def run(*, small: bool, seed: int = 0, alpha: float = 0.1) -> dict:
     calibrator = fitted.calibrators["joint"]
 
     safety_filter = SafetyFilter(system=ROBOT, d_safe=scenario.d_safe, gamma=2.0)
-    controllers = [ReferenceController(), fitted.controller("joint", alpha, safety_filter, scenario.dt)]
+    controllers = [ReferenceController(), fitted.controller("joint", alpha, safety_filter)]
     rows = {}
     for controller in controllers:
         m = summarise(simulate(scenario, controller, episodes=episodes, seed=seed + 1))

@@ -10,6 +10,7 @@ from sparc.closed_loop import ClosedLoopConfig, iterate, quantile_spread, recali
 from sparc.conformal import ConformalCalibrator, HorizonCalibrator, conformal_quantile, weighted_conformal_quantile
 from sparc.control import ReferenceController
 from sparc.errors import ConfigError
+from sparc.pipeline import filter_key
 
 ALPHA = 0.2
 BASE = np.linspace(0.01, 1.2, 199)
@@ -61,10 +62,56 @@ def test_damping_takes_an_infinite_radius_as_is_and_never_makes_nan():
     assert not out.converged and np.all(out.radius == np.inf)
 
 
-def test_the_iteration_cap_returns_the_larger_of_the_last_radius_and_its_image():
+def test_the_iteration_cap_returns_the_smallest_iterate_checked_to_be_large_enough():
+    """T(R) = 3 - 0.9 R from 1: 1 -> 2.1 -> 1.11 -> 2.001. Of the iterates only 2.1 has T(R) <= R."""
     out = iterate(_calibrator(1.0), ALPHA, _map(lambda r: 3.0 - 0.9 * r), tol=1e-9, update="plain", max_iterations=3)
     assert not out.converged and not out.cycle and out.iterations == 3
-    assert np.all(out.radius == np.maximum(out.radii[-1], out.images[-1]))
+    np.testing.assert_allclose(out.radius, [2.1, 2.1])
+    assert len(out.checks) == 1 and out.checks[0]["holds"] and not out.checks[0]["fresh"]
+    np.testing.assert_allclose(out.checks[0]["image"], out.images[1])
+
+
+@pytest.mark.parametrize("slope", [0.8, -0.5, -2.5])
+def test_the_secant_update_finds_the_fixed_point_whichever_way_t_slopes(slope):
+    """T(R) = c + s R with its fixed point at 2 (increasing, as where larger regions make pedestrians
+    accept gaps, or decreasing, even steeper than the damped update contracts for): the secant step
+    reaches it in three iterations; the damped update needs many more where T increases."""
+    f = lambda r: 2.0 * (1 - slope) + slope * r  # noqa: E731
+    out = iterate(_calibrator(1.0), ALPHA, _map(f), tol=1e-6, max_iterations=10)
+    assert out.converged and out.iterations <= 3
+    np.testing.assert_allclose(out.radius, [2.0, 2.0], rtol=1e-6)
+    if slope > 0:  # the damped update's error shrinks by 1 - (1 - s) / 2 = 0.9 a step
+        with pytest.warns(UserWarning, match="no radius it tried was verified"):  # every iterate below 2
+            damped = iterate(_calibrator(1.0), ALPHA, _map(f), tol=1e-6, update="damped", max_iterations=10)
+        assert not damped.converged and damped.radius is None
+
+
+def test_without_convergence_an_increasing_map_gives_no_radius_that_was_not_checked():
+    """T(R) = 0.5 + 0.8 R from 1, two plain steps: 1 -> 1.3 -> 1.54, every iterate too small.
+    The old rule (the larger of the last radius and its image, 1.54) is not conservative here:
+    T(1.54) = 1.73 > 1.54. Nothing passes its check, so no radius is returned."""
+    f = _map(lambda r: 0.5 + 0.8 * r)
+    with pytest.warns(UserWarning, match="no radius it tried was verified"):
+        out = iterate(_calibrator(1.0), ALPHA, f, tol=1e-9, update="plain", max_iterations=2)
+    assert not out.converged and out.radius is None and not out.verified and out.checks == []
+    with pytest.warns(UserWarning, match="no radius it tried was verified"):
+        out = iterate(_calibrator(1.0), ALPHA, f, tol=1e-9, update="plain", max_iterations=2, verify=f)
+    assert out.radius is None and [c["holds"] for c in out.checks] == [False]
+    np.testing.assert_allclose(out.checks[0]["radius"], [1.54, 1.54])
+    np.testing.assert_allclose(out.checks[0]["image"], [1.732, 1.732])
+
+
+def test_a_radius_failing_on_fresh_rollouts_gives_way_to_the_largest_seen():
+    """A map that jumps (T = 4 below R = 2, 0.5 above), damped from 1: 1 -> 2.5 -> 1.5, images
+    4, 0.5, 4. Fresh rollouts (verify) jump at 3 instead: the smallest iterate with T(R) <= R (2.5)
+    fails there, the largest radius seen (4, an image) passes and is returned."""
+    f = _map(lambda r: 4.0 if r < 2 else 0.5)
+    fresh = _map(lambda r: 4.0 if r < 3 else 0.5)
+    out = iterate(_calibrator(1.0), ALPHA, f, tol=1e-9, update="damped", max_iterations=3, verify=fresh)
+    assert not out.converged
+    assert [c["holds"] for c in out.checks] == [False, True]
+    np.testing.assert_allclose(out.checks[0]["radius"], [2.5, 2.5])
+    np.testing.assert_allclose(out.radius, [4.0, 4.0])
 
 
 def test_the_default_tolerance_is_the_quantiles_sampling_spread():
@@ -143,7 +190,7 @@ def test_recalibrate_passes_episode_lengths_to_horizon_scores():
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    (dict(update="newton"), "unknown ClosedLoopConfig.update 'newton'; choose one of 'damped', 'plain'"),
+    (dict(update="newton"), "unknown ClosedLoopConfig.update 'newton'; choose one of 'secant', 'damped', 'plain'"),
     (dict(beta=0.0), "ClosedLoopConfig.beta must be in (0, 1]; got 0.0"),
     (dict(weighting="steps"), "unknown ClosedLoopConfig.weighting 'steps'; choose one of 'episode', 'length'"),
     (dict(trajectories=0), "ClosedLoopConfig.trajectories must be an integer >= 1; got 0"),
@@ -180,17 +227,74 @@ def test_the_pipeline_calibrates_in_closed_loop_certifies_and_keeps_it(tmp_path)
                       train=TrainConfig(epochs=1))
     path = PathFilter(system=scenario.system, d_safe=scenario.d_safe)
     loop = ClosedLoopConfig(trajectories=60, certify_trajectories=80, max_iterations=3, weighting="length")
-    fitted = fit(scenario, small, closed_loop=loop, deploy=[("horizon_agent", 0.2, path)])
-    result = fitted.closed_loop[("horizon_agent", 0.2)]
+    fitted = fit(scenario, small, deploy=[("horizon_agent", 0.2, path, loop)])
+    result = fitted.closed_loop[("horizon_agent", 0.2, filter_key(path))]
     assert 1 <= result.iterations <= 3 and len(result.changes) == result.iterations
+    assert result.deployment["score"] == "horizon_agent" and result.seconds > 0
+    assert fitted.timings["closed_loop"] == result.seconds
     cert = result.certificate
     assert cert.event == "horizon_pooled" and cert.episodes == 80 and cert.interval[0] <= cert.level <= cert.interval[1]
-    ctl = fitted.controller("horizon_agent", 0.2, path, scenario.dt)
+    assert cert.calibration == result.calibrator.episodes == 60 and 0 <= cert.p_value <= 1
+    ctl = fitted.controller("horizon_agent", 0.2, path)
     np.testing.assert_array_equal(ctl.radius, result.radius)
     assert ctl.event == "horizon_pooled"
-    opened = fitted.controller("horizon_agent", 0.2, path, scenario.dt, open_loop=True)
+    opened = fitted.controller("horizon_agent", 0.2, path, open_loop=True)
     np.testing.assert_array_equal(opened.radius, fitted.calibrators["horizon_agent"].radius(0.2))
+    other = PathFilter(system=scenario.system, d_safe=0.5)  # another filter: another closed loop, not this one
+    np.testing.assert_array_equal(fitted.controller("horizon_agent", 0.2, other).radius, opened.radius)
     loaded = FittedSPARC.load(fitted.save(tmp_path / "f.sparc"))
-    np.testing.assert_array_equal(loaded.controller("horizon_agent", 0.2, path, scenario.dt).radius, result.radius)
-    with pytest.raises(ConfigError, match=re.escape("deploy names controllers to calibrate in closed loop")):
+    np.testing.assert_array_equal(loaded.controller("horizon_agent", 0.2, path).radius, result.radius)
+    stored = loaded.closed_loop[("horizon_agent", 0.2, filter_key(path))]
+    assert stored.certificate == cert and stored.deployment == result.deployment
+    np.testing.assert_array_equal(loaded.controller("horizon_agent", 0.2, other).radius, opened.radius)
+    with pytest.raises(ConfigError, match=re.escape("each deploy entry must be (score, alpha, safety_filter, "
+                                                    "ClosedLoopConfig); got ('horizon_agent', 0.2, PathFilter(")):
         fit(scenario, small, deploy=[("horizon_agent", 0.2, path)])
+
+
+@pytest.fixture(scope="module")
+def multi_step_fit():
+    from sparc.mlp import TrainConfig
+    from sparc.models import CrosswalkScenario
+    from sparc.pipeline import FitConfig, fit
+
+    scenario = CrosswalkScenario(steps=30)
+    return scenario, fit(scenario, FitConfig(train_trajectories=30, val_trajectories=10, cal_trajectories=60,
+                                             history=3, horizon=3, train=TrainConfig(epochs=1)))
+
+
+@pytest.mark.parametrize("score, event, shape", [
+    ("paper", "episode", (2,)), ("joint", "episode", (2,)), ("horizon", "horizon_episode", (3, 2)),
+    ("horizon_agent", "horizon_agent", (3, 2)), ("horizon_pooled", "horizon_pooled", (3, 2))])
+def test_every_score_of_a_multi_step_fit_recalibrates_in_closed_loop(multi_step_fit, score, event, shape):
+    """The one-step scores on the one-step errors of every step (their regions are applied at every
+    step), the horizon ones on the k-step errors of every window."""
+    from sparc.pipeline import recalibrate_closed_loop
+    from sparc.safety import SafetyFilter
+
+    scenario, fitted = multi_step_fit
+    cbf = SafetyFilter(system=scenario.system, d_safe=1.0)
+    result = recalibrate_closed_loop(fitted, scenario, cbf, score, 0.2,
+                                     ClosedLoopConfig(trajectories=60, certify_trajectories=40, max_iterations=6))
+    assert result.radius.shape == shape and result.certificate.event == event
+    assert result.calibrator.n == (60 * 28 if score == "horizon_pooled" else 60)  # 30 - 3 + 1 windows each
+    assert fitted.with_closed_loop(result).controller(score, 0.2, cbf).event == event
+
+
+def test_recalibrate_closed_loop_returns_the_result_and_leaves_the_fit_alone(multi_step_fit):
+    """Both filters of one score and alpha keep their own closed loop; the call changes nothing in
+    the fit it is given (with_closed_loop returns a new one)."""
+    from sparc.pipeline import recalibrate_closed_loop
+    from sparc.safety import SafetyFilter
+
+    scenario, fitted = multi_step_fit
+    loop = ClosedLoopConfig(trajectories=40, certify_trajectories=40, max_iterations=6)
+    a, b = (SafetyFilter(system=scenario.system, d_safe=d) for d in (1.0, 0.5))
+    ra, rb = (recalibrate_closed_loop(fitted, scenario, f, "joint", 0.2, loop) for f in (a, b))
+    assert fitted.closed_loop == {} and "closed_loop" not in fitted.timings
+    both = fitted.with_closed_loop(ra).with_closed_loop(rb)
+    assert set(both.closed_loop) == {("joint", 0.2, filter_key(a)), ("joint", 0.2, filter_key(b))}
+    assert both.timings["closed_loop"] == pytest.approx(ra.seconds + rb.seconds)
+    with pytest.raises(ConfigError, match=re.escape("result must come from sparc.pipeline.recalibrate_closed_loop")):
+        fitted.with_closed_loop(ra.__class__(ra.calibrator, ra.radii, ra.images, ra.changes, ra.spreads,
+                                             ra.converged, ra.cycle, ra.radius))

@@ -20,8 +20,12 @@ def fitted():
 
 
 def test_fit_calibrates_every_score(fitted):
-    assert set(fitted.calibrators) == {"paper", "joint", "horizon", "horizon_agent"}
-    assert all(c.n == 60 for c in fitted.calibrators.values())
+    assert set(fitted.calibrators) == {"paper", "joint", "horizon", "horizon_agent", "horizon_pooled"}
+    assert all(fitted.calibrators[s].n == 60 for s in ("paper", "joint", "horizon", "horizon_agent"))
+    pooled = fitted.calibrators["horizon_pooled"]
+    assert pooled.event == "horizon_pooled" and pooled.episodes == 60 and pooled.n == 60 * 97  # every window
+    np.testing.assert_array_equal(pooled.scales, fitted.calibrators["horizon_agent"].scales)
+    assert fitted.dt == CrosswalkScenario().dt
     assert fitted.calibrators["horizon_agent"].seed == stage_seeds(0)["calibrate"]
     assert fitted.training["samples"] == 40 * 97  # 100 - 4 + 1 windows of each training trajectory
     assert fitted.predictor.horizon == 4 and fitted.predictor.history == 3
@@ -59,11 +63,37 @@ def test_saved_fit_roundtrips_and_is_refused_elsewhere(fitted, tmp_path):
 
 def test_controller_from_a_fit(fitted):
     scenario = CrosswalkScenario()
-    controller = fitted.controller("horizon_agent", 0.15, PathFilter(system=scenario.system, d_safe=1.0), scenario.dt)
-    assert controller.describe()["event"] == "horizon_agent" and controller.horizon == 4
+    path = PathFilter(system=scenario.system, d_safe=1.0)
+    controller = fitted.controller("horizon_agent", 0.15, path)
+    assert controller.describe()["event"] == "horizon_agent" and controller.horizon == 4 and controller.dt == 0.1
+    assert fitted.controller("horizon_pooled", 0.15, path).describe()["event"] == "horizon_pooled"
+    assert fitted.controller("horizon_agent", 0.15, path, 0.1).dt == 0.1  # the fit's own dt may be given
     with pytest.raises(ConfigError, match=re.escape("unknown score 'nope'; this fit calibrated ['horizon', "
-                                                    "'horizon_agent', 'joint', 'paper']")):
-        fitted.controller("nope", 0.1, None, 0.1)
+                                                    "'horizon_agent', 'horizon_pooled', 'joint', 'paper']")):
+        fitted.controller("nope", 0.1, None)
+
+
+@pytest.mark.parametrize("dt, message", [
+    (0.2, "dt=0.2 differs from the fit's dt=0.1 s (its predictor and radii are per step of that period); refit "
+          "SPARC for the new control period"),
+    (0.0, "dt must be a finite number > 0; got 0.0"),
+    (-0.1, "dt must be a finite number > 0; got -0.1"),
+    (float("nan"), "dt must be a finite number > 0; got nan"),
+])
+def test_the_controller_of_a_fit_refuses_another_or_a_bad_dt(fitted, dt, message):
+    path = PathFilter(system=CrosswalkScenario().system, d_safe=1.0)
+    with pytest.raises(ValueError, match=re.escape(message)):
+        fitted.controller("horizon_agent", 0.15, path, dt)
+
+
+@pytest.mark.parametrize("dt", [0.0, -0.1, float("nan"), float("inf")])
+def test_sparc_controller_refuses_a_dt_that_is_not_finite_and_positive(dt):
+    from sparc.control import SPARCController
+    from sparc.safety import SafetyFilter
+
+    scenario = CrosswalkScenario()
+    with pytest.raises(ValueError, match=re.escape(f"dt must be a finite number > 0; got {dt!r}")):
+        SPARCController(None, np.zeros(2), SafetyFilter(system=scenario.system, d_safe=1.0), dt)
 
 
 def test_same_seed_same_fit_other_seed_other_fit():
@@ -97,3 +127,57 @@ def test_fit_from_data_alone_takes_its_description():
     with pytest.raises(ConfigError, match=re.escape("fit needs a scenario to collect data or to calibrate in closed "
                                                     "loop; scenario=None takes data= and no deploy= (got data=None")):
         fit(None, SMALL)
+
+
+def test_load_refuses_a_checksummed_file_that_holds_no_fit(fitted, tmp_path):
+    """A valid checksum over content that is not a fit, or a fit's metadata with keys missing: the
+    file-format error names what is wrong (not pickle's or a bare KeyError)."""
+    import io
+    import json
+
+    import torch
+
+    from sparc._io import write_checked
+    from sparc.pipeline import FITTED_VERSION
+
+    path = write_checked(tmp_path / "text.sparc", "fitted", FITTED_VERSION, b"plain text, not a torch file")
+    with pytest.raises(FileFormatError, match=re.escape(f"{path} has a valid checksum but its content is not a fit")):
+        FittedSPARC.load(path)
+    good = fitted.save(tmp_path / "good.sparc")
+    blob = torch.load(io.BytesIO(good.read_bytes().partition(b"\n")[2]), weights_only=True)
+    meta = json.loads(blob["meta"])
+    for key in ("calibrators", "config", "predictor"):
+        buf = io.BytesIO()
+        torch.save({"meta": json.dumps({k: v for k, v in meta.items() if k != key}), "weights": blob["weights"]}, buf)
+        path = write_checked(tmp_path / f"no_{key}.sparc", "fitted", FITTED_VERSION, buf.getvalue())
+        with pytest.raises(FileFormatError, match=re.escape(f"{path} is not a complete fit: its metadata lacks {key}")):
+            FittedSPARC.load(path)
+    with pytest.raises(FileFormatError, match=re.escape(f"{tmp_path} is a directory, not a SPARC fitted file")):
+        FittedSPARC.load(tmp_path)
+
+
+def test_a_fit_loads_in_another_scenario_only_when_asked_and_records_the_shift(fitted, tmp_path):
+    path = fitted.save(tmp_path / "fitted.sparc")
+    moved = CrosswalkScenario(crosswalk_centre=30.0)
+    with pytest.raises(FileFormatError, match=re.escape("pass allow_shift=True to deploy it there anyway")):
+        FittedSPARC.load(path, scenario=moved)
+    with pytest.warns(UserWarning, match=re.escape("was fitted for another scenario; deployed anyway (allow_shift)")):
+        shifted = FittedSPARC.load(path, scenario=moved, allow_shift=True)
+    assert shifted.shift == [("agent.crosswalk_centre", 42.0, 30.0), ("crosswalk_centre", 42.0, 30.0)]
+    assert FittedSPARC.load(path, scenario=CrosswalkScenario(), allow_shift=True).shift == []
+
+
+def test_a_class_of_a_script_run_as_main_is_recorded_under_the_name_other_scripts_import(tmp_path):
+    """A fit saved by ``python own.py`` describes its classes as ``own.Robot``, not ``__main__.Robot``,
+    so that another script importing ``own`` can load it."""
+    import subprocess
+    import sys
+
+    (tmp_path / "own.py").write_text(
+        "from sparc._io import describe, qualified_name\n"
+        "class Robot:\n    speed = 1.0\n"
+        "if __name__ == '__main__':\n    print(qualified_name(Robot), describe(Robot())['class'])\n")
+    (tmp_path / "other.py").write_text("import own\nfrom sparc._io import describe\nprint(describe(own.Robot())['class'])\n")
+    run = lambda script: subprocess.run([sys.executable, script], cwd=tmp_path, capture_output=True, text=True,  # noqa: E731
+                                        check=True).stdout.split()
+    assert run("own.py") == ["own.Robot", "own.Robot"] and run("other.py") == ["own.Robot"]

@@ -3,6 +3,7 @@ import re
 import numpy as np
 import pytest
 
+from oracle import OraclePredictor
 from sparc.control import Action, Controller, ReferenceController, SPARCController
 from sparc.errors import IncorrectOrderError, ShapeError
 from sparc.models import RoadVehicle1D
@@ -53,8 +54,6 @@ def test_runtime_keeps_the_joint_history_and_passes_observations_on():
 def test_batch_one_is_the_batched_path():
     system = RoadVehicle1D(lane_y=0.0)
     filt = SafetyFilter(system=system, d_safe=1.0)
-    from oracle import OraclePredictor
-
     make = lambda: SPARCController(OraclePredictor(_Still()), np.full(2, 0.5), filt, 0.1)  # noqa: E731
     one, many = Runtime(system, make()), Runtime(system, make())
     one.reset(), many.reset(2)
@@ -80,3 +79,36 @@ def test_runtime_errors_name_what_is_wrong():
         runtime.act([0.0], [[1.0, 1.0]], [1.0, 2.0])
     with pytest.raises(TypeError, match=re.escape("controller must be a sparc.control.Controller; got str")):
         Runtime(RoadVehicle1D(), "sparc")
+
+
+@pytest.mark.parametrize("batch", [0, -1, 1.5, True])
+def test_reset_refuses_a_batch_that_is_not_a_positive_integer(batch):
+    runtime = Runtime(RoadVehicle1D(), SPARCController(OraclePredictor(_Still()), np.full(2, 0.5),
+                                                       SafetyFilter(system=RoadVehicle1D(), d_safe=1.0), 0.1))
+    with pytest.raises(ValueError, match=re.escape(f"batch must be an integer >= 1; got {batch!r}")):
+        runtime.reset(batch)
+
+
+@pytest.mark.parametrize("y_next, error, message", [
+    ([[1.0, 1.0], [2.0, 2.0]], ShapeError, "y_next must have shape (N, 2) = (1, 2), the last act's agents; got (2, 2)"),
+    (np.zeros((5, 7, 3)), ShapeError, "y_next must have shape (N, 2) = (1, 2), the last act's agents; got (5, 7, 3)"),
+    ([[np.nan, 1.0]], ValueError, "y_next must be finite (the agents' observed positions); got non-finite positions "
+                                  "for agents [0]"),
+])
+def test_observe_refuses_positions_that_are_not_the_agents_of_the_last_act(y_next, error, message):
+    runtime = Runtime(RoadVehicle1D(), ReferenceController())
+    runtime.reset()
+    runtime.act([0.0], [[10.0, 1.0]], [5.0])
+    with pytest.raises(error, match=re.escape(message)):
+        runtime.observe(y_next)
+    runtime.observe([[10.0, 1.1]])  # the step is still waiting for its observation
+
+
+def test_act_refuses_another_number_of_agents_than_the_first_step():
+    runtime = Runtime(RoadVehicle1D(), ReferenceController())
+    runtime.reset()
+    runtime.act([0.0], [[10.0, 1.0]], [5.0])
+    runtime.observe([[10.0, 1.1]])
+    with pytest.raises(ShapeError, match=re.escape("y must have shape (batch, N, 2) = (1, 1, 2): the 1 agents of this "
+                                                   "episode's first step, in the same order; got (1, 2, 2)")):
+        runtime.act([0.1], [[10.0, 1.1], [3.0, 3.0]], [5.0])

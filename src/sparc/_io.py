@@ -70,6 +70,8 @@ def read_checked(path, kind: str, version: int) -> bytes:
         data = path.read_bytes()
     except FileNotFoundError:
         raise FileNotFoundError(f"{kind} file not found: {path}") from None
+    except IsADirectoryError:
+        raise FileFormatError(f"{path} is a directory, not a SPARC {kind} file") from None
     header, sep, payload = data.partition(b"\n")
     parts = header.decode("ascii", errors="replace").split(" ")
     if not sep or len(parts) != 4 or parts[0] != "SPARC" or parts[1] != kind:
@@ -193,6 +195,22 @@ def parameters(obj, _path: tuple = (), *, keep=None) -> dict:
     return {name: describe(value, path) for name, value in values.items() if keep is None or keep(name)}
 
 
+def qualified_name(obj) -> str:
+    """``module.qualname`` of a class or function, with the module it was defined in: for code of a
+    script run as ``python script.py`` (module ``__main__``), the name another script imports it
+    by (``script``; with ``python -m package.script``, ``package.script``), so that a fit saved by
+    one script loads in another that imports the same class."""
+    module = obj.__module__
+    if module == "__main__":
+        main = sys.modules.get("__main__")
+        spec = getattr(main, "__spec__", None)
+        if spec is not None and spec.name:
+            module = spec.name
+        elif getattr(main, "__file__", None):
+            module = Path(main.__file__).stem
+    return f"{module}.{obj.__qualname__}"
+
+
 def describe(obj, _path: tuple = ()):
     """A JSON-serialisable description of ``obj`` with every parameter it holds, for keys and stored configs.
 
@@ -223,10 +241,10 @@ def describe(obj, _path: tuple = ()):
     if isinstance(obj, (set, frozenset)):
         return sorted((describe(v, path) for v in obj), key=_canonical)
     if isinstance(obj, (type, types.FunctionType, types.BuiltinFunctionType, types.MethodType)):
-        return f"{obj.__module__}.{obj.__qualname__}"
+        return qualified_name(obj)
     if callable(getattr(obj, "to_dict", None)):
         return jsonable(obj.to_dict())
-    described = {"class": f"{type(obj).__module__}.{type(obj).__qualname__}", **parameters(obj, _path)}
+    described = {"class": qualified_name(type(obj)), **parameters(obj, _path)}
     if len(described) == 1 and not hasattr(obj, "__dict__") and type(obj).__repr__ is not object.__repr__:
         described["repr"] = repr(obj)
     return described

@@ -24,7 +24,7 @@ import numpy as np
 
 from sparc._compiled import kernel
 from sparc._numerics import clip
-from sparc._validation import as_array, check_alpha, check_choice, check_positive_int
+from sparc._validation import as_array, check_alpha, check_choice, check_positive, check_positive_int
 from sparc.errors import IncorrectOrderError, ShapeError
 
 __all__ = [
@@ -216,6 +216,7 @@ class ConformalCalibrator:
 
         ``position, velocity: (batch, N, 2)``.
         """
+        dt = check_positive(dt, "dt")
         return BoxRegion(position + dt * velocity, dt * self.radius(alpha))
 
     def to_dict(self) -> dict:
@@ -394,6 +395,7 @@ def horizon_boxes(position: np.ndarray, velocity: np.ndarray, dt: float, radius:
     ``position: (batch, N, 2)``, mean velocities ``velocity: (batch, N, k, 2)`` and radii
     ``radius: (k, 2)`` (m/s) -> centres ``(batch, N, k, 2)``, half-widths ``j dt R_j: (k, 2)``.
     """
+    dt = check_positive(dt, "dt")
     radius = as_array(radius, "radius", shape=(None, 2), finite=False)
     position = as_array(position, "position", shape=(None, None, 2), finite=False)
     velocity = as_array(velocity, "velocity", finite=False)

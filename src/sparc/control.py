@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sparc._io import class_parameters, describe, digest
-from sparc._validation import as_array, check_alpha
+from sparc._validation import as_array, check_alpha, check_positive
 from sparc.conformal import BoxRegion, ConformalCalibrator, horizon_boxes
 from sparc.prediction import Predictor
 from sparc.safety import FilterResult, PathFilter, SafetyFilter
@@ -164,7 +164,7 @@ class SPARCController(Controller):
             raise ValueError(f"radius must be >= 0 (inf allowed); got {self.radius}")
         self.horizon = self.radius.shape[0]
         self.filter = safety_filter
-        self.dt = float(dt)
+        self.dt = check_positive(dt, "dt")
         self.history = predictor.history
         self.name, self.score, self.alpha, self.event = name, score, alpha, event
         self._lead = self.dt * np.arange(1, self.horizon + 1)  # (k,): box j holds its agent j dt ahead

@@ -64,7 +64,7 @@ def _check(history: np.ndarray, vehicles: np.ndarray | None) -> tuple[np.ndarray
 def constant_velocity(history: np.ndarray, horizon: int, dt: float) -> np.ndarray:
     """``v_hat_j = (Y_t - Y_{t-1}) / dt`` for ``j = 1..k``: ``(S, H, 2) -> (S, k, 2)``."""
     history, _ = _check(history, None)
-    v = (history[:, -1] - history[:, -2]) / dt
+    v = (history[:, -1] - history[:, -2]) / check_positive(dt, "dt")
     return np.repeat(v[:, None], check_positive_int(horizon, "horizon"), axis=1)
 
 
@@ -80,6 +80,7 @@ def kalman_cv(history: np.ndarray, horizon: int, dt: float, *, accel_std: float 
     """
     history, _ = _check(history, None)
     a, r = check_positive(accel_std, "accel_std"), check_positive(position_std, "position_std")
+    dt = check_positive(dt, "dt")
     f = np.array([[1.0, dt], [0.0, 1.0]])
     q = a * a * np.array([[dt ** 4 / 4, dt ** 3 / 2], [dt ** 3 / 2, dt ** 2]])
     x = np.stack([history[:, 0], (history[:, 1] - history[:, 0]) / dt], axis=1)  # (S, 2 state, 2 axes)
@@ -120,7 +121,7 @@ def interaction_features(history: np.ndarray, vehicles: np.ndarray, dt: float, *
     """
     history, vehicles = _check(history, vehicles)
     rot = ego_rotation(history)
-    v_cv = (history[:, -1] - history[:, -2]) / dt
+    v_cv = (history[:, -1] - history[:, -2]) / check_positive(dt, "dt")
     present = np.isfinite(vehicles).all(axis=-1)
     veh = np.where(present[..., None], vehicles, 0.0)
     r = np.einsum("sab,smb->sma", rot, veh[..., :2] - history[:, -1, None])

@@ -15,7 +15,7 @@ import numpy as np
 
 from sparc._compiled import kernel
 from sparc._io import read_checked, write_checked
-from sparc._validation import check_positive_int
+from sparc._validation import check_positive, check_positive_int
 from sparc.control import ReferenceController
 from sparc.errors import FileFormatError
 from sparc.scenarios import Scenario
@@ -34,6 +34,9 @@ class TrajectoryDataset:
     dt: float
     scenario: dict
     agent: dict
+
+    def __post_init__(self):
+        self.dt = check_positive(self.dt, "TrajectoryDataset.dt")
 
     def __len__(self) -> int:
         return len(self.trajectories)
@@ -107,11 +110,12 @@ def collect(scenario: Scenario, trajectories: int, *, seed: int = 0, progress: b
     return TrajectoryDataset(result.trajectories, scenario.dt, scenario.to_dict(), scenario.agent.to_dict())
 
 
-def residuals(predictor, dataset: TrajectoryDataset) -> np.ndarray:
+def residuals(predictor, dataset: TrajectoryDataset, *, one_step: bool = False) -> np.ndarray:
     """Prediction errors ``dY/dt - predictor(window)`` over whole trajectories: ``(K, T, N, 2)``,
-    or for a :class:`sparc.prediction.HorizonPredictor` ``(K, T - k + 1, N, k, 2)``; zero at
-    steps after an episode finished."""
-    horizon = getattr(predictor, "horizon", None)
+    or for a :class:`sparc.prediction.HorizonPredictor` ``(K, T - k + 1, N, k, 2)`` (with
+    ``one_step``: its one-step forecasts' errors at every step, ``(K, T, N, 2)``); zero at steps
+    after an episode finished."""
+    horizon = None if one_step else getattr(predictor, "horizon", None)
     if horizon is None:
         windows, targets = dataset.windows(predictor.history)
         predict = predictor.predict

@@ -8,13 +8,14 @@ builds the controller for any score and ``alpha``::
     controller = fitted.controller("horizon_agent", 0.15, PathFilter(system=scenario.system, d_safe=1.0))
     fitted.save("fitted.sparc")
 
-Closed-loop calibration (:func:`recalibrate_closed_loop`, or ``fit(..., closed_loop=ClosedLoopConfig(),
-deploy=[(score, alpha, safety_filter)])``) recalibrates a score on rollouts of the deployed
-controller until the radius settles and certifies it on fresh rollouts; ``controller`` then uses
-the closed-loop radius::
+Closed-loop calibration (:func:`recalibrate_closed_loop`, or ``fit(..., deploy=[(score, alpha,
+safety_filter, ClosedLoopConfig())])``) recalibrates a score on rollouts of the deployed
+controller until the radius settles and certifies it on fresh rollouts; the fit with that
+result (:meth:`FittedSPARC.with_closed_loop`) builds that controller with the closed-loop radius::
 
     result = recalibrate_closed_loop(fitted, scenario, path_filter, "horizon_agent", 0.15)
-    result.converged, result.radius, result.certificate.level, result.certificate.interval
+    result.converged, result.radius, result.certificate.level, result.certificate.holds
+    fitted = fitted.with_closed_loop(result)
 
 Training samples are windows of ``H`` joint states and, for each of the next ``k`` steps, the
 mean velocity ``(Y_{t+j} - Y_t) / (j dt)``, ``j = 1..k`` (targets ``(samples, N k, 2)``); steps
@@ -29,14 +30,15 @@ import io
 import json
 import logging
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from sparc._io import differences, jsonable, read_checked, sources_digest, write_checked
-from sparc._validation import check_alpha, check_positive_int
-from sparc.closed_loop import ClosedLoopConfig, RecalibrationResult, certify, recalibrate
+from sparc._io import describe, differences, digest, jsonable, read_checked, sources_digest, write_checked
+from sparc._validation import check_alpha, check_positive, check_positive_int
+from sparc.closed_loop import Certificate, ClosedLoopConfig, RecalibrationResult, certify, recalibrate
 from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator
 from sparc.control import SPARCController
 from sparc.data import TrajectoryDataset, collect, residuals
@@ -50,8 +52,10 @@ __all__ = [
     "ClosedLoopConfig",
     "FitConfig",
     "FittedSPARC",
+    "POOLED",
     "calibrate",
     "collect_splits",
+    "filter_key",
     "fit",
     "recalibrate_closed_loop",
     "stage_seeds",
@@ -60,7 +64,10 @@ __all__ = [
 
 log = logging.getLogger("sparc")
 
-FITTED_VERSION = 1
+FITTED_VERSION = 2
+#: the name, in a fit, of the length-weighted ``"horizon_agent"`` calibration (the pooled (step,
+#: agent) event; :class:`sparc.conformal.HorizonCalibrator` ``weighting="length"``)
+POOLED = "horizon_pooled"
 STAGES = ("collect", "split", "train", "evaluate", "calibrate")
 
 
@@ -102,109 +109,174 @@ class FitConfig:
 
     @property
     def scores(self) -> tuple[str, ...]:
-        """The scores calibrated: the paper's and the joint one, and for ``horizon > 1`` the two
-        multi-step scores."""
-        return SCORES + (HorizonCalibrator.SCORES if self.horizon > 1 else ())
+        """The calibrations made: the paper's and the joint one-step scores, and for ``horizon >
+        1`` the two multi-step scores and the length-weighted ``"horizon_agent"`` (:data:`POOLED`)."""
+        return SCORES + (HorizonCalibrator.SCORES + (POOLED,) if self.horizon > 1 else ())
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def filter_key(safety_filter) -> str:
+    """A short digest of ``safety_filter``'s full description (:func:`sparc._io.describe`: its
+    class, parameters and system), which keys a closed-loop calibration: another filter, another
+    closed loop."""
+    return digest(describe(safety_filter))[:16]
 
 
 @dataclass
 class FittedSPARC:
     """A trained predictor with its conformalized calibrators, and what they were made for.
 
-    ``calibrators``: score name -> conformalized calibrator; ``scenario``: the description
-    (:meth:`Scenario.to_dict`) of the scenario fitted for, ``collection`` of the one its data were
-    rolled out in (None: the same); ``training``: the loss curves; ``timings``: seconds per stage;
-    ``closed_loop``: ``(score, alpha)`` -> the closed-loop calibration of that controller
-    (:func:`recalibrate_closed_loop`; its radius replaces the open-loop one in :meth:`controller`);
-    ``sources``: the digest of the library's sources that made it (:func:`sparc._io.sources_digest`;
-    None for a file saved before it was recorded).
+    ``calibrators``: name (:attr:`FitConfig.scores`) -> conformalized calibrator; ``scenario``: the
+    description (:meth:`Scenario.to_dict`) of the scenario fitted for, ``collection`` of the one
+    its data were rolled out in (None: the same); ``dt``: its control period (s), which the
+    predictor's velocities and the radii are per; ``training``: the loss curves; ``timings``:
+    seconds per stage; ``closed_loop``: ``(score, alpha, filter_key(filter))`` -> the closed-loop
+    calibration of that controller (:meth:`with_closed_loop`; its radius replaces the open-loop
+    one in :meth:`controller`); ``sources``: the digest of the library's sources that made it
+    (:func:`sparc._io.sources_digest`); ``shift``: where it was loaded for another scenario
+    (:meth:`load` with ``allow_shift``), the ``(key, fitted, deployed)`` differences, else empty.
     """
 
     predictor: Predictor
     calibrators: dict[str, ConformalCalibrator]
     scenario: dict
     config: FitConfig
+    dt: float
     collection: dict | None = None
     training: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     closed_loop: dict = field(default_factory=dict)
     sources: str | None = field(default_factory=sources_digest)
+    shift: list = field(default_factory=list)
 
-    def controller(self, score: str, alpha: float, safety_filter: SafetyFilter | PathFilter, dt: float, *,
-                   name: str = "sparc", open_loop: bool = False) -> SPARCController:
-        """SPARC(alpha) on the calibrator of ``score``: with the closed-loop radius if
-        :func:`recalibrate_closed_loop` made one for ``(score, alpha)`` (unless ``open_loop``)."""
+    def __post_init__(self):
+        self.dt = check_positive(self.dt, "FittedSPARC.dt")
+
+    def controller(self, score: str, alpha: float, safety_filter: SafetyFilter | PathFilter, dt: float | None = None,
+                   *, name: str = "sparc", open_loop: bool = False) -> SPARCController:
+        """SPARC(alpha) on the calibration ``score``, at the fit's ``dt``: with the closed-loop radius
+        if :meth:`with_closed_loop` added one for ``(score, alpha, safety_filter)`` (unless
+        ``open_loop``). ``dt`` need not be given; one that differs from the fit's is refused (the
+        predictor and the radii are per step of the fit's period: refit for another)."""
         if score not in self.calibrators:
             raise ConfigError(f"unknown score {score!r}; this fit calibrated {sorted(self.calibrators)}")
         alpha = check_alpha(alpha)
-        closed = None if open_loop else self.closed_loop.get((score, alpha))
+        if dt is not None and check_positive(dt, "dt") != self.dt:
+            raise ConfigError(f"dt={dt!r} differs from the fit's dt={self.dt!r} s (its predictor and radii are per "
+                              "step of that period); refit SPARC for the new control period")
+        calibrator = self.calibrators[score]
+        closed = None if open_loop else self.closed_loop.get((score, alpha, filter_key(safety_filter)))
         if closed is None:
-            return SPARCController.calibrated(self.predictor, self.calibrators[score], alpha, safety_filter, dt,
-                                              name=name)
-        return SPARCController(self.predictor, closed.radius, safety_filter, dt, name=name, score=score, alpha=alpha,
-                               event=closed.calibrator.event)
+            return SPARCController(self.predictor, calibrator.radius(alpha), safety_filter, self.dt, name=name,
+                                   score=score, alpha=alpha, event=calibrator.event)
+        if closed.radius is None:
+            raise ConfigError(f"the closed-loop calibration of {score!r} at alpha={alpha:g} with this filter found no "
+                              "verified radius (it did not converge); recalibrate with more iterations or "
+                              "trajectories, or pass open_loop=True for the open-loop radius")
+        return SPARCController(self.predictor, closed.radius, safety_filter, self.dt, name=name, score=score,
+                               alpha=alpha, event=closed.calibrator.event)
+
+    def with_closed_loop(self, result: RecalibrationResult) -> FittedSPARC:
+        """A copy that deploys ``result`` (of :func:`recalibrate_closed_loop`) for the score, alpha
+        and filter it was made for, replacing any earlier one for them; its time is added to
+        ``timings["closed_loop"]``."""
+        deployment = result.deployment
+        if deployment is None or set(deployment) < {"score", "alpha", "filter_key"}:
+            raise ConfigError("result must come from sparc.pipeline.recalibrate_closed_loop (it names the score, alpha "
+                              f"and filter it deploys); got deployment {deployment!r}")
+        if deployment["score"] not in self.calibrators:
+            raise ConfigError(f"result is for score {deployment['score']!r}; this fit calibrated "
+                              f"{sorted(self.calibrators)}")
+        key = (deployment["score"], float(deployment["alpha"]), deployment["filter_key"])
+        timings = {**self.timings, "closed_loop": self.timings.get("closed_loop", 0.0) + result.seconds}
+        return dataclasses.replace(self, closed_loop={**self.closed_loop, key: result}, timings=timings)
 
     def save(self, path) -> Path:
         """One checksummed file (written atomically): weights, standardisation, calibration scores,
-        and the scenario, config and training they came from."""
+        the closed-loop calibrations, and the scenario, config and training they came from."""
         import torch
 
         base = getattr(self.predictor, "base", self.predictor)
-        meta = {"predictor": base.state(), "horizon": getattr(self.predictor, "horizon", 1),
+        meta = {"predictor": base.state(), "horizon": getattr(self.predictor, "horizon", 1), "dt": self.dt,
                 "calibrators": {k: c.to_dict() for k, c in self.calibrators.items()},
                 "scenario": self.scenario, "collection": self.collection, "config": self.config.to_dict(),
                 "training": self.training, "timings": self.timings, "sources": self.sources,
-                "closed_loop": [{"score": k[0], "alpha": k[1], "radius": np.asarray(r.radius).tolist(),
-                                 "event": r.calibrator.event, "result": r.to_dict()}
+                "closed_loop": [{"key": list(k), "event": r.calibrator.event, "result": r.to_dict()}
                                 for k, r in self.closed_loop.items()]}
         buf = io.BytesIO()
         torch.save({"meta": json.dumps(jsonable(meta)), "weights": base.network.state_dict()}, buf)
         return write_checked(path, "fitted", FITTED_VERSION, buf.getvalue())
 
     @classmethod
-    def load(cls, path, *, scenario: Scenario | None = None) -> FittedSPARC:
-        """Read :meth:`save`'s file; with ``scenario``, refuse a fit made for another one (naming
-        every differing key)."""
+    def load(cls, path, *, scenario: Scenario | None = None, allow_shift: bool = False) -> FittedSPARC:
+        """Read :meth:`save`'s file. With ``scenario``, a fit made for another one is refused
+        (naming every differing key), unless ``allow_shift``: then it loads, warns, and records the
+        differences in ``shift`` (deploying a fit in a changed world, as a shift study does)."""
+        import pickle
+
         import torch
 
-        blob = torch.load(io.BytesIO(read_checked(path, "fitted", FITTED_VERSION)), weights_only=True)
-        meta = json.loads(blob["meta"])
+        payload = read_checked(path, "fitted", FITTED_VERSION)
+        try:
+            blob = torch.load(io.BytesIO(payload), weights_only=True)
+            meta = json.loads(blob["meta"])
+            weights = blob["weights"]
+        except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, TypeError, KeyError) as exc:
+            raise FileFormatError(f"{path} has a valid checksum but its content is not a fit: {exc}") from None
+        missing = [k for k in ("predictor", "horizon", "dt", "calibrators", "scenario", "collection", "config",
+                               "training", "timings", "closed_loop") if not isinstance(meta, dict) or k not in meta]
+        if missing:
+            raise FileFormatError(f"{path} is not a complete fit: its metadata lacks {', '.join(missing)}")
+        shift = []
         if scenario is not None and meta["scenario"] != jsonable(scenario.to_dict()):
-            diffs = "; ".join(f"{k}: stored {a!r} vs given {b!r}"
-                              for k, a, b in differences(meta["scenario"], jsonable(scenario.to_dict())))
-            raise FileFormatError(f"{path} was fitted for another scenario ({diffs})")
-        state = meta["predictor"]
-        base = MLPPredictor(**state)
-        base.network.load_state_dict(blob["weights"])
-        base.network.eval()
-        predictor = base if meta["horizon"] == 1 else HorizonPredictor(base, meta["horizon"])
-        calibrators = {k: (HorizonCalibrator if k in HorizonCalibrator.SCORES else ConformalCalibrator).from_dict(s)
-                       for k, s in meta["calibrators"].items()}
-        config = meta["config"]
-        train = {**config["train"], "hidden": tuple(config["train"]["hidden"])}
-        config = FitConfig(**{**config, "train": TrainConfig(**train)})
-        fitted = cls(predictor, calibrators, meta["scenario"], config, meta["collection"], meta["training"],
-                     meta["timings"], sources=meta.get("sources"))
-        for item in meta.get("closed_loop", []):
-            fitted.closed_loop[(item["score"], float(item["alpha"]))] = _stored_recalibration(item, calibrators)
-        return fitted
+            shift = differences(meta["scenario"], jsonable(scenario.to_dict()))
+            diffs = "; ".join(f"{k}: stored {a!r} vs given {b!r}" for k, a, b in shift)
+            if not allow_shift:
+                raise FileFormatError(f"{path} was fitted for another scenario ({diffs}); pass allow_shift=True to "
+                                      "deploy it there anyway")
+            warnings.warn(f"{path} was fitted for another scenario; deployed anyway (allow_shift): {diffs}",
+                          stacklevel=2)
+        try:
+            base = MLPPredictor(**meta["predictor"])
+            base.network.load_state_dict(weights)
+            base.network.eval()
+            predictor = base if meta["horizon"] == 1 else HorizonPredictor(base, meta["horizon"])
+            calibrators = {k: _calibrator_from_dict(state) for k, state in meta["calibrators"].items()}
+            config = meta["config"]
+            train = {**config["train"], "hidden": tuple(config["train"]["hidden"])}
+            config = FitConfig(**{**config, "train": TrainConfig(**train)})
+            closed = {(item["key"][0], float(item["key"][1]), item["key"][2]):
+                      _stored_recalibration(item, calibrators) for item in meta["closed_loop"]}
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise FileFormatError(f"{path} holds a malformed fit ({type(exc).__name__}: {exc})") from None
+        return cls(predictor, calibrators, meta["scenario"], config, meta["dt"], meta["collection"], meta["training"],
+                   meta["timings"], closed, sources=meta.get("sources"), shift=shift)
+
+
+def _calibrator_from_dict(state: dict) -> ConformalCalibrator:
+    """A stored calibrator (:meth:`ConformalCalibrator.to_dict`) of its own class."""
+    horizon = state.get("score") in HorizonCalibrator.SCORES
+    return (HorizonCalibrator if horizon else ConformalCalibrator).from_dict(state)
 
 
 def _stored_recalibration(item: dict, calibrators: dict) -> RecalibrationResult:
-    """A loaded closed-loop calibration: its radii, changes and certificate as stored (the
+    """A loaded closed-loop calibration: its radii, changes, checks and certificate as stored (the
     iterations' scores are not kept; the calibrator is the open-loop one with the stored event)."""
     r = item["result"]
-    cal = copy.copy(calibrators[item["score"]])
+    cal = copy.copy(calibrators[item["key"][0]])
     if isinstance(cal, HorizonCalibrator) and item["event"] == "horizon_pooled":
         cal.weighting = "length"
-    out = RecalibrationResult(cal, [np.asarray(x) for x in r["radii"]], [np.asarray(x) for x in r["images"]],
-                              r["changes"], r["spreads"], r["converged"], r["cycle"], np.asarray(item["radius"]),
-                              r["eps"])
-    out.stored_certificate = r["certificate"]
-    return out
+    certificate = None
+    if r["certificate"] is not None:
+        stored = {k: v for k, v in r["certificate"].items() if k != "holds"}
+        certificate = Certificate(**{**stored, "interval": tuple(stored["interval"])})
+    return RecalibrationResult(cal, [np.asarray(x) for x in r["radii"]], [np.asarray(x) for x in r["images"]],
+                               r["changes"], r["spreads"], r["converged"], r["cycle"],
+                               None if r["radius"] is None else np.asarray(r["radius"]), r["eps"],
+                               [{**c, "radius": np.asarray(c["radius"]), "image": np.asarray(c["image"])}
+                                for c in r["checks"]], certificate, r["seconds"], r["deployment"])
 
 
 def collect_splits(scenario: Scenario, config: FitConfig, *, collection: Scenario | None = None,
@@ -229,41 +301,49 @@ def training_samples(part: TrajectoryDataset, history: int, horizon: int = 1) ->
 
 def calibrate(predictor: Predictor, train: TrajectoryDataset, cal: TrajectoryDataset, *, horizon: int = 1,
               seed: int = 0) -> dict[str, ConformalCalibrator]:
-    """Every score: scales fitted on ``train``'s residuals, conformalized on ``cal``'s (whole
-    trajectories; the multi-step scores with the episodes' lengths, ``"horizon_agent"``'s draws
-    from ``seed``)."""
-    train_res = residuals(predictor, train)
-    one_step = train_res if horizon == 1 else train_res[..., 0, :]
+    """Every score of :attr:`FitConfig.scores`: scales fitted on ``train``'s residuals,
+    conformalized on ``cal``'s (whole trajectories). The one-step scores (``"paper"``,
+    ``"joint"``) take the one-step errors of every step, whatever ``horizon``, since their regions
+    are applied at every step; the multi-step ones the ``k``-step errors of every window, with the
+    episodes' lengths (``"horizon_agent"``'s draws from ``seed``; :data:`POOLED` is
+    ``"horizon_agent"`` length-weighted, for the pooled (step, agent) event)."""
+    one_step = residuals(predictor, train, one_step=True)
     out = {s: ConformalCalibrator(s).fit(one_step) for s in SCORES}
     if horizon > 1:
+        train_res = residuals(predictor, train)
         out.update({s: HorizonCalibrator(s, seed=seed).fit(train_res) for s in HorizonCalibrator.SCORES})
-    del train_res, one_step  # the training split's residuals only fix the scales
-    cal_res = residuals(predictor, cal)
-    for score, calibrator in out.items():
-        if score in HorizonCalibrator.SCORES:
-            calibrator.conformalize(cal_res, cal.trajectories.length)
-        else:
-            calibrator.conformalize(cal_res if horizon == 1 else cal_res[..., 0, :])
+        out[POOLED] = HorizonCalibrator("horizon_agent", seed=seed, weighting="length").fit(train_res)
+        del train_res  # the training split's residuals only fix the scales
+    one_step = residuals(predictor, cal, one_step=True)  # every step the one-step regions are applied at
+    for score in SCORES:
+        out[score].conformalize(one_step)
+    del one_step
+    if horizon > 1:
+        cal_res = residuals(predictor, cal)
+        for score in HorizonCalibrator.SCORES + (POOLED,):
+            out[score].conformalize(cal_res, cal.trajectories.length)
     return out
 
 
 def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collection: Scenario | None = None,
-        data: TrajectoryDataset | None = None, closed_loop: ClosedLoopConfig | None = None, deploy=(),
-        executor=None, progress: bool = False) -> FittedSPARC:
+        data: TrajectoryDataset | None = None, deploy=(), executor=None, progress: bool = False) -> FittedSPARC:
     """Collect, split by trajectory, train and calibrate SPARC for ``scenario``.
 
     The data are rolled out in ``collection`` (default ``scenario``; e.g. reference speeds drawn
     for data, a fixed one for deployment) under the reference control, or given as ``data``
     (whole trajectories of ``scenario``; ``scenario=None`` for data SPARC did not simulate, e.g. a
     third-party simulator's rollouts: the fit is then described by ``data.scenario``). Every
-    random stage draws from :func:`stage_seeds` of ``config.seed``. With ``closed_loop``, every
-    ``(score, alpha, safety_filter)`` of ``deploy`` is then calibrated in closed loop in
-    ``scenario`` (:func:`recalibrate_closed_loop`).
+    random stage draws from :func:`stage_seeds` of ``config.seed``. Every ``(score, alpha,
+    safety_filter, closed_loop_config)`` of ``deploy`` is then calibrated in closed loop in
+    ``scenario`` (:func:`recalibrate_closed_loop`) and added to the fit (:meth:`FittedSPARC.with_closed_loop`).
     """
-    if deploy and closed_loop is None:
-        raise ConfigError("deploy names controllers to calibrate in closed loop; pass closed_loop=ClosedLoopConfig()")
     if not isinstance(config, FitConfig):
         raise ConfigError(f"config must be a sparc.pipeline.FitConfig; got {type(config).__name__}")
+    deploy = list(deploy)
+    for entry in deploy:
+        if not isinstance(entry, tuple) or len(entry) != 4 or not isinstance(entry[3], ClosedLoopConfig):
+            raise ConfigError("each deploy entry must be (score, alpha, safety_filter, ClosedLoopConfig); got "
+                              f"{entry!r}")
     if scenario is None and (data is None or deploy):
         raise ConfigError("fit needs a scenario to collect data or to calibrate in closed loop; scenario=None "
                           f"takes data= and no deploy= (got data={'given' if data is not None else None}, "
@@ -274,6 +354,9 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
         parts = collect_splits(scenario, config, collection=collection, executor=executor, progress=progress)
     else:
         parts = data.split(config.sizes, seed=seeds["split"])
+    dt = parts["train"].dt
+    if scenario is not None and scenario.dt != dt:
+        raise ConfigError(f"the data's dt={dt!r} s differs from the scenario's dt={scenario.dt!r} s")
     timings["collect"] = time.perf_counter() - start
 
     start = time.perf_counter()
@@ -290,9 +373,10 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
     calibrators = calibrate(predictor, parts["train"], parts["cal"], horizon=config.horizon, seed=seeds["calibrate"])
     timings["calibrate"] = time.perf_counter() - start
     fitted = FittedSPARC(predictor, calibrators, data.scenario if scenario is None else scenario.to_dict(), config,
-                         None if collection is None else collection.to_dict(), training.to_dict(), timings)
-    for score, alpha, safety_filter in deploy:
-        recalibrate_closed_loop(fitted, scenario, safety_filter, score, alpha, closed_loop, executor=executor)
+                         dt, None if collection is None else collection.to_dict(), training.to_dict(), timings)
+    for score, alpha, safety_filter, closed_loop in deploy:
+        fitted = fitted.with_closed_loop(recalibrate_closed_loop(fitted, scenario, safety_filter, score, alpha,
+                                                                 closed_loop, executor=executor))
     return fitted
 
 
@@ -304,24 +388,28 @@ def recalibrate_closed_loop(fitted: FittedSPARC, scenario: Scenario, safety_filt
     ``scenario`` until the radius settles (:func:`sparc.closed_loop.recalibrate`), then certify
     it on ``config.certify_trajectories`` fresh rollouts (:func:`sparc.closed_loop.certify`).
 
-    The controller is SPARC with ``safety_filter`` (or ``controller_factory(radius)``). The result
-    (iterations, radii, convergence, certificate) is kept in ``fitted.closed_loop[(score, alpha)]``
-    and used by :meth:`FittedSPARC.controller`; its time is added to ``fitted.timings``.
+    The controller is SPARC with ``safety_filter`` (or ``controller_factory(radius)``). Returns the
+    result (iterations, radii, convergence, certificate, time, and the deployment it was made
+    for); ``fitted`` is not changed: ``fitted.with_closed_loop(result)`` deploys it.
     """
     if not isinstance(config, ClosedLoopConfig):
         raise ConfigError(f"config must be a sparc.closed_loop.ClosedLoopConfig; got {type(config).__name__}")
     if score not in fitted.calibrators:
         raise ConfigError(f"unknown score {score!r}; this fit calibrated {sorted(fitted.calibrators)}")
     alpha = check_alpha(alpha)
+    if scenario.dt != fitted.dt:
+        raise ConfigError(f"the scenario's dt={scenario.dt!r} s differs from the fit's dt={fitted.dt!r} s; refit "
+                          "SPARC for the new control period")
     calibrator = fitted.calibrators[score]
-    if config.weighting == "length" and score != "horizon_agent":
+    if config.weighting == "length" and calibrator.score != "horizon_agent":
         raise ConfigError(f"ClosedLoopConfig.weighting='length' applies to the 'horizon_agent' score; got {score!r}")
-    event = (calibrator.event if config.weighting == "episode" or score != "horizon_agent" else "horizon_pooled")
+    pooled = config.weighting == "length" or getattr(calibrator, "weighting", None) == "length"
+    event = "horizon_pooled" if pooled else calibrator.event
 
     def make(radius):
         if controller_factory is not None:
             return controller_factory(radius)
-        return SPARCController(fitted.predictor, radius, safety_filter, scenario.dt, name=name, score=score,
+        return SPARCController(fitted.predictor, radius, safety_filter, fitted.dt, name=name, score=score,
                                alpha=alpha, event=event)
 
     seeds = config.seeds()
@@ -329,17 +417,18 @@ def recalibrate_closed_loop(fitted: FittedSPARC, scenario: Scenario, safety_filt
     result = recalibrate(scenario, fitted.predictor, calibrator, alpha, make, trajectories=config.trajectories,
                          seed=seeds["iterate"], tol=config.tol, max_iterations=config.max_iterations,
                          update=config.update, beta=config.beta, weighting=config.weighting, robust=config.robust,
-                         draw_seed=seeds["draws"], executor=executor)
-    if certify_result:
+                         draw_seed=seeds["draws"], verify_seed=seeds["verify"], executor=executor)
+    if certify_result and result.radius is not None:
+        n = result.calibrator.episodes if pooled else result.calibrator.n
         result.certificate = certify(scenario, make(result.radius), alpha, episodes=config.certify_trajectories,
-                                     seed=seeds["certify"], executor=executor)
-    seconds = time.perf_counter() - start
-    fitted.timings["closed_loop"] = fitted.timings.get("closed_loop", 0.0) + seconds
-    fitted.closed_loop[(score, alpha)] = result
+                                     seed=seeds["certify"], calibration=n, executor=executor)
+    result.seconds = time.perf_counter() - start
+    result.deployment = {"score": score, "alpha": alpha, "filter": describe(safety_filter),
+                         "filter_key": filter_key(safety_filter), "config": config.to_dict()}
     log.info("closed-loop calibration of %s at alpha=%g: %d iterations, converged %s, radius %s -> %s%s (%.0f s)",
              score, alpha, result.iterations, result.converged, np.round(result.radii[0].ravel()[:2], 4),
-             np.round(np.asarray(result.radius).ravel()[:2], 4),
+             None if result.radius is None else np.round(np.asarray(result.radius).ravel()[:2], 4),
              "" if result.certificate is None else
              f", certified {result.certificate.event} {result.certificate.level:.4f} "
-             f"[{result.certificate.interval[0]:.4f}, {result.certificate.interval[1]:.4f}]", seconds)
+             f"[{result.certificate.interval[0]:.4f}, {result.certificate.interval[1]:.4f}]", result.seconds)
     return result

@@ -25,6 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from sparc.control import Action, Controller, Observation
+from sparc._validation import check_positive_int
 from sparc.errors import IncorrectOrderError, ShapeError
 from sparc.prediction import HistoryBuffer, joint_state
 from sparc.systems import ControlAffineSystem
@@ -66,10 +67,12 @@ class Runtime:
         self._buffer: HistoryBuffer | None = None
         self._pending: tuple[Observation, Action, np.ndarray | None] | None = None
         self._u_prev: np.ndarray | None = None
+        self._agents: int | None = None
         self.t = 0
 
     def reset(self, batch: int = 1, u_prev=None) -> None:
         """Start ``batch`` episodes; ``u_prev: (batch, m)`` or ``(m,)`` for batch 1 (optional)."""
+        batch = check_positive_int(batch, "batch")
         self.controller.reset(batch)
         self._buffer = HistoryBuffer(max(1, self.controller.history))
         self._pending = None
@@ -87,6 +90,12 @@ class Runtime:
             raise IncorrectOrderError("Incorrect method order: call reset before act.")
         if rows is not None:
             rows = self._check_rows(rows, len(x))
+        y = np.asarray(y)
+        if self.t == 0:
+            self._agents = y.shape[1] if y.ndim == 3 else None
+        elif y.shape[1:] != (self._agents, 2) or len(y) != len(x):
+            raise ShapeError(f"y must have shape (batch, N, 2) = ({len(x)}, {self._agents}, 2): the {self._agents} "
+                             f"agents of this episode's first step, in the same order; got {y.shape}")
         u_prev = u_ref if self._u_prev is None else self._u_prev
         window = self._buffer.push(joint_state(self.system.position(x), self.system.velocity(x, u_prev), y))
         if rows is None:
@@ -113,10 +122,15 @@ class Runtime:
         return rows
 
     def observe_batch(self, y_next: np.ndarray) -> None:
-        """The agents' positions ``y_next: (batch, N, 2)`` after the last :meth:`act_batch`."""
+        """The agents' positions ``y_next: (batch, N, 2)`` after the last :meth:`act_batch` (the
+        shape of its ``y``)."""
         if self._pending is None:
             raise IncorrectOrderError("Incorrect method order: call act before observe.")
         obs, action, rows = self._pending
+        expected = (len(self._u_prev),) + obs.y.shape[1:]
+        if np.shape(y_next) != expected:
+            raise ShapeError(f"y_next must have the shape (batch, N, 2) = {expected} of the last act's agents; got "
+                             f"{np.shape(y_next)}")
         self.controller.observe(obs, action, y_next if rows is None else y_next[rows])
         self._pending = None
 
@@ -139,5 +153,13 @@ class Runtime:
             action=action)
 
     def observe(self, y_next) -> None:
-        """One robot: the agents' positions ``y_next: (N, 2)`` after the last :meth:`act`."""
-        self.observe_batch(np.asarray(y_next, float)[None])
+        """One robot: the agents' positions ``y_next: (N, 2)`` after the last :meth:`act`, finite."""
+        y_next = np.asarray(y_next, float)
+        if self._pending is not None and y_next.shape != self._pending[0].y.shape[1:]:
+            raise ShapeError(f"y_next must have shape (N, 2) = {self._pending[0].y.shape[1:]}, the last act's agents; "
+                             f"got {y_next.shape}")
+        if not np.all(np.isfinite(y_next)):
+            bad = np.flatnonzero(~np.isfinite(y_next).all(axis=-1)) if y_next.ndim == 2 else []
+            raise ValueError(f"y_next must be finite (the agents' observed positions); got non-finite positions for "
+                             f"agents {list(map(int, bad))}")
+        self.observe_batch(y_next[None])

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sparc._validation import check_positive_int
+from sparc._validation import check_positive, check_positive_int
 from sparc.control import Controller
 from sparc.errors import ShapeError
 from sparc.metrics import EpisodeSummary, EpisodeTally
@@ -75,7 +75,7 @@ class Trajectories:
 
     def agent_velocity(self, dt: float) -> np.ndarray:
         """Realised agent velocities ``(Y_{t+1} - Y_t) / dt``: ``(K, T, N, 2)``."""
-        return np.diff(self.agent_position, axis=1) / dt
+        return np.diff(self.agent_position, axis=1) / check_positive(dt, "dt")
 
     def __len__(self) -> int:
         return self.vehicle_position.shape[0]
@@ -288,6 +288,7 @@ def simulate(scenario: Scenario, controller: Controller, *, episodes: int, seed:
     from tqdm.auto import tqdm
 
     episodes = check_positive_int(episodes, "episodes")
+    check_positive(scenario.dt, f"{type(scenario).__name__}.dt")
     shard_size = check_positive_int(shard_size, "shard_size")
     record = check_positive_int(record, "record", minimum=0)
     if record > episodes:

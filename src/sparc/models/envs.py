@@ -41,6 +41,7 @@ class CrosswalkEnv(gym.Env):
 
     def __init__(self, scenario: Scenario | None = None, *, collision_penalty: float = 100.0):
         self.scenario = CrosswalkScenario() if scenario is None else scenario
+        check_positive(self.scenario.dt, f"{type(self.scenario).__name__}.dt")
         self.collision_penalty = check_positive(collision_penalty, "collision_penalty", allow_zero=True)
         self.system, self.agent = self.scenario.system, self.scenario.agent
         features = 4 + 2 * self.scenario.num_agents

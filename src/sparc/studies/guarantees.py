@@ -478,8 +478,12 @@ class _Study:
             log.info("recalibrated alpha=%g in %d iterations: radius %s -> %s", alpha,
                      self.recalibrations[alpha].iterations, self.recalibrations[alpha].radii[0],
                      self.recalibrations[alpha].radius)
-        return SPARCController(self.joint, self.recalibrations[alpha].radius, self.filter, self.scenario.dt,
-                               name="sparc_recalibrated", score="joint", alpha=alpha)
+        radius = self.recalibrations[alpha].radius
+        if radius is None:
+            raise ConfigError(f"closed-loop recalibration at alpha={alpha:g} found no verified radius in "
+                              f"{self.config.recalibration_max_iterations} iterations; raise recalibration_max_iterations")
+        return SPARCController(self.joint, radius, self.filter, self.scenario.dt, name="sparc_recalibrated",
+                               score="joint", alpha=alpha)
 
     def _variants(self) -> dict[str, _Variant]:
         cal, f, dt, joint = self.calibrators, self.filter, self.scenario.dt, self.joint

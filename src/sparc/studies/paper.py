@@ -255,7 +255,11 @@ def _controllers(config: PaperStudyConfig, predictor: MLPPredictor, calibrators:
                     result = recalibrate_closed_loop(fitted, scenario, filt, score, a, config.closed_loop, name=name,
                                                      executor=executor)
                     closed[f"{family}@{a:g}"] = result
-                    out.append(fitted.controller(score, a, filt, scenario.dt, name=name))
+                    if result.radius is None:
+                        log.warning("%s at alpha=%g: no verified closed-loop radius; its row uses the open-loop one",
+                                    family, a)
+                    out.append(fitted.with_closed_loop(result).controller(score, a, filt, name=name,
+                                                                          open_loop=result.radius is None))
                 else:
                     out.append(SPARCController.calibrated(predictor, calibrators[score], a, filt, scenario.dt,
                                                           name=name))
@@ -356,7 +360,6 @@ def _fitted(config: PaperStudyConfig, out: Path | None, executor) -> FittedSPARC
 def _study(config: PaperStudyConfig, fitted: FittedSPARC, out: Path | None, executor) -> StudyResult:
     """Evaluate every controller of ``config`` with ``fitted`` (``run`` after its fit)."""
     training = fitted.training
-    fitted.closed_loop = {}  # recomputed for this study's filters and closed-loop config
     study = _evaluate(config, fitted.predictor, fitted.calibrators, dict(fitted.timings), out, executor, fitted)
     study.results["training"] = {"samples": training["samples"], "epochs": len(training["train_loss"]),
                                  "final_train_loss": training["train_loss"][-1],
