@@ -298,3 +298,32 @@ def test_recalibrate_closed_loop_returns_the_result_and_leaves_the_fit_alone(mul
     with pytest.raises(ConfigError, match=re.escape("result must come from sparc.pipeline.recalibrate_closed_loop")):
         fitted.with_closed_loop(ra.__class__(ra.calibrator, ra.radii, ra.images, ra.changes, ra.spreads,
                                              ra.converged, ra.cycle, ra.radius))
+
+
+@pytest.mark.parametrize("event", ["episode", "horizon_agent"])
+def test_a_correct_calibration_fails_the_certificate_at_its_level(event):
+    """Under the hypothesis the certificate tests, the radius's coverage is Beta(k, n + 1 - k) and the
+    certified level its estimate from m fresh episodes: it fails in 5 % of calibrations (exact for the
+    per-episode count, a normal approximation for the averaged events), and a coverage 3 points short
+    fails it in most. Without the calibration's spread (calibration=None) a correct one fails far
+    more often than 5 %."""
+    from sparc.closed_loop import certificate_p_value
+
+    rng, n, m, alpha, draws = np.random.default_rng(3), 1000, 2000, 0.1, 4000
+    k = int(np.ceil((n + 1) * (1 - alpha)))
+    coverage = rng.beta(k, n + 1 - k, size=draws)
+
+    def failures(cov, calibration=n):
+        out = 0
+        for c in cov:
+            x = rng.binomial(m, c)
+            level = x / m
+            se = np.sqrt(level * (1 - level) / m)
+            out += certificate_p_value(event, level, (level - 1.96 * se, level + 1.96 * se), m, alpha,
+                                       calibration)[0] < 0.05
+        return out / len(cov)
+
+    rate = failures(coverage)
+    assert 0.035 <= rate <= 0.058, rate
+    assert failures(coverage[:500] - 0.03) >= 0.8
+    assert failures(coverage[:500], calibration=None) > 0.12

@@ -3,7 +3,8 @@ import re
 import numpy as np
 import pytest
 
-from sparc.data import collect
+from sparc.conformal import conformal_rank
+from sparc.data import TrajectoryDataset, collect
 from sparc.errors import ConfigError, FileFormatError
 from sparc.mlp import TrainConfig
 from sparc.models import CrosswalkScenario
@@ -181,3 +182,40 @@ def test_a_class_of_a_script_run_as_main_is_recorded_under_the_name_other_script
     run = lambda script: subprocess.run([sys.executable, script], cwd=tmp_path, capture_output=True, text=True,  # noqa: E731
                                         check=True).stdout.split()
     assert run("own.py") == ["own.Robot", "own.Robot"] and run("other.py") == ["own.Robot"]
+
+
+def test_one_step_scores_of_a_multi_step_fit_cover_every_step_they_are_applied_at():
+    """Split conformal holds given the pool's bag of trajectories, so over random recalibrations of
+    one pool the mean coverage of a new trajectory is exactly k / (n + 1). The one-step regions of a
+    k = 8 fit are applied at every step: counted over every step with a region, from the boxes
+    themselves, the joint box and each coordinate of the paper's box cover as calibrated (calibrated
+    on the first T - k + 1 windows only, they fell 4-6 points short here)."""
+    from sparc.pipeline import calibrate
+
+    scenario, alpha, n = CrosswalkScenario(steps=30), 0.2, 100
+    fitted = fit(scenario, FitConfig(train_trajectories=40, val_trajectories=10, cal_trajectories=60, history=3,
+                                     horizon=8, train=TrainConfig(epochs=1)))
+    pool = collect(scenario, 600, seed=5)
+    train = collect(scenario, 40, seed=6)
+    traj = pool.trajectories
+    windows, _ = pool.windows(3)
+    velocity = fitted.predictor.predict(windows.reshape(-1, *windows.shape[2:])).reshape(len(pool), 30, -1, 2)
+    y, live = traj.agent_position, traj.valid()
+    rng = np.random.default_rng(7)
+    joint, paper = [], []
+    for _ in range(150):
+        order = rng.permutation(len(pool))
+        cal_part = TrajectoryDataset(traj.take(np.sort(order[:n])), pool.dt, pool.scenario, pool.agent)
+        test = order[n:]
+        cals = calibrate(fitted.predictor, train, cal_part, horizon=8, seed=0)
+        for score, out in (("joint", joint), ("paper", paper)):
+            region = cals[score].predict_region(y[test, :-1].reshape(-1, 1, 2), velocity[test].reshape(-1, 1, 2),
+                                                scenario.dt, alpha)
+            nxt = y[test, 1:].reshape(-1, 1, 2)
+            inside = ((region.lower <= nxt) & (nxt <= region.upper)).reshape(len(test), 30, 2)
+            inside |= ~live[test][..., None]  # steps after an episode ended count nothing
+            per_episode = inside.all(axis=1)  # (test, 2): every step, per coordinate
+            out.append(per_episode.all(axis=1).mean() if score == "joint" else per_episode.mean(axis=0))
+    expected = conformal_rank(n, alpha) / (n + 1)
+    assert abs(np.mean(joint) - expected) < 0.01, (np.mean(joint), expected)
+    assert np.all(np.abs(np.mean(paper, axis=0) - expected) < 0.01), (np.mean(paper, axis=0), expected)

@@ -513,3 +513,27 @@ def test_compiled_pedestrian_mean_is_the_numpy_formula():
         np.testing.assert_array_equal(*(np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (got, want)))
     with pytest.raises(ShapeError, match=r"y \(batch, N, 2\); got \(3, 2\), \(3, 2\) and \(2, 1, 2\)"):
         ped.mean_velocity(np.zeros((3, 2)), np.zeros((3, 2)), np.zeros((2, 1, 2)))
+
+
+def test_the_brake_reactive_pedestrian_is_the_paper_one_until_the_vehicle_brakes():
+    """At a constant vehicle speed it is the paper's pedestrian, draw for draw; once the speed it sees
+    drops by more than brake_drop in a step it crosses at rush_speed for the rest of the episode."""
+    from sparc.checks import check_agent
+    from sparc.models import BrakeReactivePedestrian, CoupledGaussianPedestrian
+
+    agent, paper = BrakeReactivePedestrian(), CoupledGaussianPedestrian()
+    check_agent(agent)
+    p, y = np.array([[30.0, 12.5], [30.0, 12.5]]), np.array([[[42.0, 5.0]], [[42.0, 5.0]]])
+    state = agent.initial_state(y, np.random.default_rng(0))
+    a, b = np.random.default_rng(1), np.random.default_rng(1)
+    for speed in (10.0, 10.0):
+        v = np.array([[speed, 0.0], [speed, 0.0]])
+        velocity, state = agent.step(p, v, y, state, a)
+        np.testing.assert_array_equal(velocity, paper.sample_velocity(p, v, y, b))
+    v = np.array([[10.0, 0.0], [9.5, 0.0]])  # the second episode's vehicle brakes
+    velocity, state = agent.step(p, v, y, state, a)
+    noise = paper.sample_velocity(p, v, y, b) - paper.mean_velocity(p, v, y)
+    np.testing.assert_allclose(velocity[1, 0, 1] - noise[1, 0, 1], 3.0)
+    np.testing.assert_array_equal(velocity[0], (paper.mean_velocity(p, v, y) + noise)[0])
+    velocity, state = agent.step(p, np.array([[10.0, 0.0], [9.5, 0.0]]), y, state, a)  # it keeps rushing
+    assert state[1].tolist() == [[False], [True]]

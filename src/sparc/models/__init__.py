@@ -9,6 +9,7 @@ from importlib import import_module
 _EXPORTS = {
     "RoadVehicle1D": "vehicles", "DoubleIntegrator2D": "vehicles",
     "PedestrianConfig": "pedestrians", "CoupledGaussianPedestrian": "pedestrians",
+    "BrakeReactivePedestrian": "pedestrians",
     "SocialForceConfig": "social_force", "SocialForcePedestrian": "social_force",
     "ReleasedSocialForceConfig": "social_force", "ReleasedSocialForcePedestrian": "social_force",
     "CrosswalkScenario": "scenarios", "CrosswalkScenario2D": "scenarios", "AuthorsScenario": "scenarios",

@@ -11,7 +11,7 @@ from sparc._compiled import kernel
 from sparc.agents import AgentModel
 from sparc.errors import ConfigError, ShapeError
 
-__all__ = ['PedestrianConfig', 'CoupledGaussianPedestrian']
+__all__ = ['PedestrianConfig', 'CoupledGaussianPedestrian', 'BrakeReactivePedestrian']
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -136,3 +136,37 @@ def _mean_from(v, speed_scale, tanh_of, exp_of, evade, keep_away, centre_speed, 
             tau = speed * (0.5 + 0.5 * tanh_of[0, b, i]) * exp_of[0, b, i]
             out[b, i, 0] = (evade * tau + keep_away * exp_of[1, b, i]) * tanh_of[1, b, i] - centre_speed * tanh_of[2, b, i]
             out[b, i, 1] = walk * (1.0 - slow_down * tau)
+
+
+class BrakeReactivePedestrian(CoupledGaussianPedestrian):
+    """The paper's pedestrian, who hurries across once it has seen the vehicle brake.
+
+    Each step it compares the vehicle's speed along the road with the one it saw the step before;
+    a drop of more than ``brake_drop`` (m/s per step) reads as "the vehicle is yielding", and from
+    then on, for the rest of the episode, it crosses at ``rush_speed`` (m/s, in its crossing
+    direction) instead of its cautious ``phi_perp`` (the parallel part and the noise are the paper
+    pedestrian's). A vehicle at a constant speed never triggers it, so data collected at constant
+    speeds are the paper pedestrian's, while a controller that brakes shifts the distribution of
+    the pedestrians it brakes for: a closed-loop shift that open-loop calibration cannot see.
+    State: the last speed seen ``(batch,)`` and who is rushing ``(batch, N)``.
+    """
+
+    def __init__(self, config: PedestrianConfig | None = None, *, brake_drop: float = 0.1, rush_speed: float = 3.0,
+                 **geometry):
+        super().__init__(config, **geometry)
+        if not brake_drop > 0 or not rush_speed > 0:
+            raise ConfigError(f"brake_drop and rush_speed must be > 0; got {brake_drop!r} and {rush_speed!r}")
+        self.brake_drop, self.rush_speed = float(brake_drop), float(rush_speed)
+
+    def initial_state(self, y0, rng):
+        return None, np.zeros(y0.shape[:2], bool)
+
+    def step(self, vehicle_position, vehicle_velocity, y, state, rng):
+        seen, rushing = state
+        speed = np.asarray(vehicle_velocity, dtype=float)[:, 0]
+        if seen is not None:
+            rushing = rushing | (seen - speed > self.brake_drop)[:, None]
+        velocity = self.mean_velocity(vehicle_position, vehicle_velocity, y)
+        velocity[..., 1] = np.where(rushing, self.config.crossing_direction * self.rush_speed, velocity[..., 1])
+        velocity += rng.standard_normal(y.shape) * self._sigma  # the draws of sample_velocity
+        return velocity, (speed, rushing)
