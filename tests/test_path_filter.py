@@ -1,15 +1,17 @@
 """The path filter: excluded intervals and the closest allowed input against brute force, closed-form
 crossings, the largest-margin fallback, faults and errors."""
 
+import re
+
 import numpy as np
 import pytest
 
 from baseline import baseline
 from sparc.conformal import BoxRegion
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ShapeError
 from sparc.models.vehicles import DoubleIntegrator2D, RoadVehicle1D
-from sparc.safety import PathFilter, closest_allowed, excluded_interval
-from sparc.systems import FunctionalSystem
+from sparc.safety import PathFilter, SafetyFilter, closest_allowed, excluded_interval
+from sparc.systems import ControlAffineSystem, FunctionalSystem
 
 
 def _box_distance(points, centre, half):
@@ -150,6 +152,65 @@ def test_path_filter_rejects_what_it_cannot_do():
         filt(np.zeros((1, 1)), np.zeros((1, 1)), region, np.array([0.1]))
     with pytest.raises(ValueError, match="lead_time must be 2 positive times"):
         filt(np.zeros((1, 1)), np.zeros((1, 1)), region, np.array([0.1, 0.0]))
+
+
+class _LaneDoubleIntegrator(ControlAffineSystem):
+    """A car on a lane that accelerates: ``x = (s, v)``, ``s_dot = v``, ``v_dot = a``, input ``a`` in
+    [-6, 3] m/s^2, position ``(s, 0)``. Its input does not set the velocity: ``J g = 0``."""
+
+    state_dim, u_min, u_max = 2, np.array([-6.0]), np.array([3.0])
+
+    def f(self, x):
+        return np.stack([x[:, 1], np.zeros(len(x))], -1)
+
+    def g(self, x):
+        return np.tile([[[0.0], [1.0]]], (len(x), 1, 1))
+
+    def position(self, x):
+        return np.stack([x[:, 0], np.zeros(len(x))], -1)
+
+    def position_jacobian(self, x):
+        return np.tile([[[1.0, 0.0], [0.0, 0.0]]], (len(x), 1, 1))
+
+    def position_acceleration(self, x):
+        return np.zeros((len(x), 2)), np.tile([[[1.0], [0.0]]], (len(x), 1, 1))
+
+
+def _acceleration_message(name):
+    return (f"PathFilter needs an input that sets the planar velocity (a speed, as RoadVehicle1D's: velocity(x, u) = "
+            f"v0(x) + v1(x) u); {name}'s input does not move its position directly (position_jacobian(x) @ g(x) = 0 at "
+            "x = 0 and x = 1: an acceleration, say), so the path under a held input is not p(x) + tau velocity(x, u). "
+            "For an acceleration input use SafetyFilter(relative_degree=2).")
+
+
+def test_path_filter_refuses_an_acceleration_input():
+    """A 1-D double integrator (scalar acceleration) ran without a word, its path taken as p + tau v
+    whatever the input (issue 24, item 5): refused, with what it needs and what to use instead;
+    the second-order SafetyFilter takes it. A FunctionalSystem of the same dynamics likewise."""
+    with pytest.raises(ConfigError, match=re.escape(_acceleration_message("_LaneDoubleIntegrator"))):
+        PathFilter(system=_LaneDoubleIntegrator(), d_safe=1.0)
+    functional = FunctionalSystem(f=lambda x: np.stack([x[:, 1], 0 * x[:, 1]], -1),
+                                  g=lambda x: np.tile([[[0.0], [1.0]]], (len(x), 1, 1)),
+                                  position=lambda x: np.stack([x[:, 0], 0 * x[:, 0]], -1),
+                                  position_jacobian=lambda x: np.tile([[[1.0, 0.0], [0.0, 0.0]]], (len(x), 1, 1)),
+                                  u_min=[-6.0], u_max=[3.0], state_dim=2)
+    with pytest.raises(ConfigError, match=re.escape(_acceleration_message("FunctionalSystem"))):
+        PathFilter(system=functional, d_safe=1.0)
+    out = SafetyFilter(system=_LaneDoubleIntegrator(), d_safe=1.0, relative_degree=2)(
+        np.array([[0.0, 10.0]]), np.array([[3.0]]), BoxRegion(np.array([[[16.0, 0.0]]]), np.zeros(2)))
+    # h = 15, h_dot = -10: h_ddot + 2 h_dot + h >= 0 is -u - 20 + 15 >= 0, so it brakes at 5 m/s^2
+    assert out.feasible[0] and out.u[0, 0] == pytest.approx(-5.0)
+
+
+def test_path_filter_takes_a_speed_input_whatever_the_state():
+    """Inputs that set the velocity pass: the road vehicle, a vehicle whose speed enters only away
+    from x = 0 (J g = 0 at x = 0, not at x = 1)."""
+    PathFilter(system=RoadVehicle1D(), d_safe=1.0)
+    scaled = FunctionalSystem(f=lambda x: np.zeros_like(x), g=lambda x: x[:, :, None],
+                              position=lambda x: np.stack([x[:, 0], 0 * x[:, 0]], -1),
+                              position_jacobian=lambda x: np.tile([[[1.0], [0.0]]], (len(x), 1, 1)),
+                              u_min=[0.0], u_max=[15.0], state_dim=1)
+    PathFilter(system=scaled, d_safe=1.0)
 
 
 def test_closest_allowed_with_unbounded_inputs_and_bad_intervals():

@@ -23,7 +23,7 @@ from sparc._compiled import kernel
 from sparc._numerics import clip, norm2d
 from sparc._validation import check_bounds, check_choice, check_positive
 from sparc.conformal import BoxRegion, box_distance
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ShapeError
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["BarrierValue", "region_barrier", "QPSolution", "verified", "solve_cbf_qp", "solve_qp_daqp", "SafetyFilter",
@@ -91,57 +91,122 @@ class QPSolution(NamedTuple):
 FEASIBILITY_TOLERANCE = 1e-9
 
 
+def _normalised(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each constraint ``a_k u >= b_k`` divided by ``||a_k||``: ``A: (batch, K, m)``, ``b: (batch,
+    K)``; returns ``A / c``, ``b / c`` and ``c: (batch, K)``. ``c = s sqrt(sum_i (a_ki / s)^2)``,
+    ``s = max_i |a_ki|`` (no overflow; for one input ``c = |a|`` exactly, so ``a / c = +-1``);
+    ``c = 1`` for a zero row (met iff ``b_k <= 0``) and one with a NaN or an infinity."""
+    top = np.abs(A).max(axis=2)
+    scaled = (top > 0) & np.isfinite(top)
+    s = np.where(scaled, top, 1.0)
+    with np.errstate(invalid="ignore", over="ignore"):
+        c = np.where(scaled, s * np.sqrt(((A / s[..., None]) ** 2).sum(axis=2)), 1.0)
+    return A / c[..., None], b / c, c
+
+
+def _meets(A: np.ndarray, b: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Where ``u`` meets each constraint of normalised rows (:func:`_normalised`), within rounding:
+    ``A u - b >= -tol (1 + |b| + sum_i |A_i u_i|)``, ``tol`` = :data:`FEASIBILITY_TOLERANCE`, and
+    ``A u - b > -inf``; a zero row, which rounds nothing, exactly: ``b <= 0``. ``A: (..., K, m)``,
+    ``b: (..., K)``, ``u: (..., m)``; returns ``(..., K)`` bool."""
+    terms = A * u[..., None, :]
+    with np.errstate(invalid="ignore", over="ignore"):
+        slack = terms.sum(axis=-1) - b
+        least = np.where(np.any(A != 0, axis=-1),
+                         -FEASIBILITY_TOLERANCE * (1.0 + np.abs(b) + np.abs(terms).sum(axis=-1)), 0.0)
+        return (slack >= least) & (slack > -np.inf)
+
+
+def _verified_normalised(sol: QPSolution, u_ref, A, b, u_min, u_max) -> QPSolution:
+    """:func:`verified` of rows already normalised (:func:`_normalised`)."""
+    tol = FEASIBILITY_TOLERANCE
+    with np.errstate(invalid="ignore", over="ignore"):
+        inside = (sol.u >= u_min - tol * (1.0 + np.abs(u_min))) & (sol.u <= u_max + tol * (1.0 + np.abs(u_max)))
+    feasible = sol.feasible & _meets(A, b, sol.u).all(axis=1) & inside.all(axis=1)
+    return sol._replace(u=np.where(feasible[:, None], sol.u, np.clip(u_ref, u_min, u_max)), feasible=feasible)
+
+
 def verified(sol: QPSolution, u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndarray,
              u_max: np.ndarray) -> QPSolution:
     """``sol`` with ``feasible`` kept only where ``u`` meets its own constraints (elsewhere
     ``u = clip(u_ref)``, as for every infeasible row).
 
-    ``A u - b >= -tol (1 + |b| + sum_i |A_i u_i|)`` for every constraint and
-    ``u_min - tol (1 + |u_min|) <= u <= u_max + tol (1 + |u_max|)``, ``tol`` =
-    :data:`FEASIBILITY_TOLERANCE`: rounding in a correct answer passes, a violating input is
-    never reported feasible. ``A: (batch, K, m)``, ``b: (batch, K)``, ``sol.u: (batch, m)``.
+    In normalised units: each constraint divided by ``||a_k||`` (:func:`_normalised`),
+    ``a_k u - b_k >= -tol (1 + |b_k| + sum_i |a_ki u_i|)`` (and ``> -inf``) for every constraint
+    (a zero row exactly: ``b_k <= 0``; :func:`_meets`) and ``u_min - tol (1 + |u_min|) <= u <=
+    u_max + tol (1 + |u_max|)``, ``tol`` = :data:`FEASIBILITY_TOLERANCE`: rounding in a correct
+    answer passes, a violating input is never reported feasible, and the slack is a distance,
+    whatever the rows' scale. ``A: (batch, K, m)``, ``b: (batch, K)``, ``sol.u: (batch, m)``.
     """
-    tol = FEASIBILITY_TOLERANCE
-    terms = A * sol.u[:, None, :]
-    with np.errstate(invalid="ignore", over="ignore"):
-        meets = terms.sum(axis=2) - b >= -tol * (1.0 + np.abs(b) + np.abs(terms).sum(axis=2))
-        inside = (sol.u >= u_min - tol * (1.0 + np.abs(u_min))) & (sol.u <= u_max + tol * (1.0 + np.abs(u_max)))
-    feasible = sol.feasible & meets.all(axis=1) & inside.all(axis=1)
-    return sol._replace(u=np.where(feasible[:, None], sol.u, np.clip(u_ref, u_min, u_max)), feasible=feasible)
+    An, bn, _ = _normalised(A, b)
+    return _verified_normalised(sol, u_ref, An, bn, u_min, u_max)
+
+
+def _breakpoints(u_ref, a, b, corner, u_min, u_max):
+    """The breakpoint search of :func:`_single_constraint` on rows whose ``a . clip(u_ref) < b``:
+    ``lambda: (k,)`` and ``clip(u_ref + lambda a): (k, m)``."""
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        breaks = np.concatenate([(u_min - u_ref) / a, (u_max - u_ref) / a], axis=1)
+    breaks = np.where(np.isfinite(breaks) & (breaks > 0), breaks, 0.0)
+    breaks = np.sort(breaks, axis=1)  # (k, 2m)
+    with np.errstate(over="ignore"):  # a huge breakpoint times a large a_i saturates at the bound anyway
+        phi = np.einsum("km,kjm->kj", a, np.clip(u_ref[:, None, :] + breaks[..., None] * a[:, None, :], u_min, u_max))
+    # past the last breakpoint every coordinate sits at the corner; rounding in u_ref + lambda a
+    # must not hide that phi reaches b there (a constraint met only at the corner)
+    phi[:, -1] = np.einsum("km,km->k", a, corner)
+    # first breakpoint at which phi reaches b (the last where even the corner misses b by rounding:
+    # it passed the check); phi is linear between
+    reach = phi >= b[:, None]
+    reach[:, -1] = True
+    j = np.argmax(reach, axis=1)
+    rows = np.arange(len(j))
+    lam_hi, phi_hi = breaks[rows, j], phi[rows, j]
+    lam_lo = np.where(j > 0, breaks[rows, j - 1], 0.0)
+    phi_lo = np.where(j > 0, phi[rows, np.maximum(j - 1, 0)], np.einsum("km,km->k", a, np.clip(u_ref, u_min, u_max)))
+    slope = np.where(lam_hi > lam_lo, (phi_hi - phi_lo) / np.where(lam_hi > lam_lo, lam_hi - lam_lo, 1.0), 0.0)
+    lam = np.where(slope > 0, lam_lo + (b - phi_lo) / np.where(slope > 0, slope, 1.0), lam_hi)
+    return lam, np.clip(u_ref + lam[:, None] * a, u_min, u_max)
+
+
+def _binary_scale(norm: np.ndarray) -> np.ndarray:
+    """``2^-e`` for ``norm = f 2^e``, ``f`` in ``[0.5, 1)`` (``e`` kept within ``[-1021, 1021]``, so
+    ``2^-e`` is a normal float): a row times it has a norm in ``[0.5, 1)`` and no new rounding."""
+    return np.ldexp(1.0, -np.clip(np.frexp(norm)[1], -1021, 1021))
 
 
 def _single_constraint(u_ref, a, b, u_min, u_max):
-    """One constraint ``a . u >= b`` and a box, any ``m`` (breakpoint search on ``lambda``)."""
+    """One constraint ``a . u >= b`` and a box, any ``m`` (breakpoint search on ``lambda``):
+    ``u_ref, a: (batch, m)``, ``b: (batch,)``.
+
+    Feasible where the box corner maximising ``a . u`` passes the check in normalised units
+    (:func:`_meets` of :func:`_normalised`). The search runs on the row times a power of two
+    (:func:`_binary_scale`): its norm within ``[0.5, 1)``, no breakpoint overflowing whatever the
+    row's scale, and, there being no rounding in that scaling, the answer of the row as given
+    (dividing by the norm itself would round ``a`` and ``b``, which moves the answer of a
+    constraint met only at the corner by up to 1e-11). Where its answer misses the constraint,
+    by rounding in ``u_ref + lambda a`` when ``|u_ref|`` is far larger than the box, the search
+    runs again from that answer (inside the box: the rounding is then that of the answer's
+    size), and where even that misses, the answer is the corner, which meets it.
+    """
+    an, bn, norm = (v[:, 0] for v in _normalised(a[:, None, :], b[:, None]))
+    scale = _binary_scale(norm)
+    a, b = a * scale[:, None], b * scale
     u0 = np.clip(u_ref, u_min, u_max)
     best = np.where(a > 0, u_max, u_min)  # the box corner that maximises a . u
     active = np.einsum("bm,bm->b", a, u0) < b
-    feasible = np.einsum("bm,bm->b", a, best) >= b
+    feasible = _meets(an[:, None], bn[:, None], best)[:, 0]
     lam = np.zeros(b.shape)
     u = u0.copy()
     solve = active & feasible
     if np.any(solve):
-        ur, aa, bb, corner = u_ref[solve], a[solve], b[solve], best[solve]
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            breaks = np.concatenate([(u_min - ur) / aa, (u_max - ur) / aa], axis=1)
-        breaks = np.where(np.isfinite(breaks) & (breaks > 0), breaks, 0.0)
-        breaks = np.sort(breaks, axis=1)  # (k, 2m)
-        with np.errstate(over="ignore"):  # a huge breakpoint times a large a_i saturates at the bound anyway
-            phi = np.einsum("km,kjm->kj", aa,
-                            np.clip(ur[:, None, :] + breaks[..., None] * aa[:, None, :], u_min, u_max))
-        # past the last breakpoint every coordinate sits at the corner; rounding in ur + lambda a
-        # must not hide that phi reaches b there (a constraint met only at the corner)
-        phi[:, -1] = np.einsum("km,km->k", aa, corner)
-        # first breakpoint at which phi reaches b (one exists: phi[:, -1] >= b); phi is linear between
-        j = np.argmax(phi >= bb[:, None], axis=1)
-        rows = np.arange(len(j))
-        lam_hi, phi_hi = breaks[rows, j], phi[rows, j]
-        lam_lo = np.where(j > 0, breaks[rows, j - 1], 0.0)
-        phi_lo = np.where(j > 0, phi[rows, np.maximum(j - 1, 0)], np.einsum("km,km->k", aa, np.clip(ur, u_min, u_max)))
-        slope = np.where(lam_hi > lam_lo, (phi_hi - phi_lo) / np.where(lam_hi > lam_lo, lam_hi - lam_lo, 1.0), 0.0)
-        lam_s = np.where(slope > 0, lam_lo + (bb - phi_lo) / np.where(slope > 0, slope, 1.0), lam_hi)
-        lam[solve] = lam_s
-        u[solve] = np.clip(ur + lam_s[:, None] * aa, u_min, u_max)
-    return QPSolution(u=u, feasible=feasible, active=active, multiplier=2.0 * lam[:, None])
+        lam[solve], u[solve] = _breakpoints(u_ref[solve], a[solve], b[solve], best[solve], u_min, u_max)
+        miss = solve & ~_meets(an[:, None], bn[:, None], u)[:, 0]
+        if np.any(miss):  # again from the rounded answer; the corner if that misses too
+            _, again = _breakpoints(u[miss], a[miss], b[miss], best[miss], u_min, u_max)
+            met = _meets(an[miss][:, None], bn[miss][:, None], again)[:, 0]
+            u[miss] = np.where(met[:, None], again, best[miss])
+    # lambda of the scaled row is that of the row as given over the scale: 2 lambda scale is its multiplier
+    return QPSolution(u=u, feasible=feasible, active=active, multiplier=(2.0 * lam * scale)[:, None])
 
 
 @kernel
@@ -153,37 +218,65 @@ def _clip(x, lower, upper):
     return upper if upper < x or math.isnan(upper) else x
 
 
+@kernel
+def _meets_scalar(a, b, u):
+    """:func:`_meets` of one constraint ``a u >= b`` on one input, normalised here: ``a / c``,
+    ``b / c`` with ``c = |a|`` (1 where ``a`` is 0 or not finite), as :func:`_normalised` divides."""
+    c = abs(a) if 0 < abs(a) < np.inf else 1.0
+    term, bn = a / c * u, b / c
+    slack = term - bn
+    if a == 0:  # a zero row rounds nothing
+        return slack >= 0.0 and slack > -np.inf
+    return slack >= -FEASIBILITY_TOLERANCE * (1.0 + abs(bn) + abs(term)) and slack > -np.inf
+
+
+@kernel(error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
+def _search_scalar(ur, ai, bi, corner, lower, upper):
+    """:func:`_breakpoints` of one row on one input: ``(lambda, u)``. The two breakpoints are
+    ``lambda = (lower - u_ref) / a`` and ``(upper - u_ref) / a`` (kept where finite and ``> 0``, else 0),
+    ``phi`` at the second is ``a`` times the corner; ``0.0 +`` is einsum's start of a sum."""
+    u0 = _clip(ur, lower, upper)
+    s0, s1 = (lower - ur) / ai, (upper - ur) / ai
+    s0 = s0 if math.isfinite(s0) and s0 > 0 else 0.0
+    s1 = s1 if math.isfinite(s1) and s1 > 0 else 0.0
+    s0, s1 = min(s0, s1), max(s0, s1)
+    phi0 = 0.0 + ai * _clip(ur + s0 * ai, lower, upper)
+    if phi0 >= bi:  # the first breakpoint at which phi reaches b
+        lam_lo, phi_lo, lam_hi, phi_hi = 0.0, 0.0 + ai * u0, s0, phi0
+    else:
+        lam_lo, phi_lo, lam_hi, phi_hi = s0, phi0, s1, 0.0 + ai * corner
+    slope = (phi_hi - phi_lo) / (lam_hi - lam_lo) if lam_hi > lam_lo else 0.0
+    lam = lam_lo + (bi - phi_lo) / slope if slope > 0 else lam_hi
+    return lam, _clip(ur + lam * ai, lower, upper)
+
+
 @kernel(error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
 def _single_scalar(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
     """:func:`verified` of :func:`_single_constraint` for one input (``m = 1``), row by row with the
-    same rounded operations: ``u_ref, a, b`` and the outputs ``(batch,)``. The two breakpoints are
-    ``lambda = (lower - u_ref) / a`` and ``(upper - u_ref) / a`` (kept where finite and ``> 0``, else 0),
-    ``phi`` at the second is ``a`` times the corner; ``0.0 +`` is einsum's start of a sum."""
+    same rounded operations: ``u_ref, a, b`` and the outputs ``(batch,)``. Feasible where the
+    corner passes the check in normalised units (:func:`_meets_scalar`); the search
+    (:func:`_search_scalar`) on the row times the power of two of :func:`_binary_scale` (the
+    answer of the row as given, to the bit), again from its answer where that misses the
+    constraint, and the corner where that misses too."""
     tol = FEASIBILITY_TOLERANCE
     for i in range(u_ref.size):
-        ur, ai, bi = u_ref[i], a[i], b[i]
+        ur = u_ref[i]
+        norm = abs(a[i]) if 0 < abs(a[i]) < np.inf else 1.0
+        scale = math.ldexp(1.0, -min(max(math.frexp(norm)[1], -1021), 1021))
+        ai, bi = a[i] * scale, b[i] * scale
         u0 = _clip(ur, lower, upper)
         corner = upper if ai > 0 else lower
         active[i] = 0.0 + ai * u0 < bi
-        ok = 0.0 + ai * corner >= bi
+        ok = _meets_scalar(a[i], b[i], corner)
         lam, ui = 0.0, u0
         if active[i] and ok:
-            s0, s1 = (lower - ur) / ai, (upper - ur) / ai
-            s0 = s0 if math.isfinite(s0) and s0 > 0 else 0.0
-            s1 = s1 if math.isfinite(s1) and s1 > 0 else 0.0
-            s0, s1 = min(s0, s1), max(s0, s1)
-            phi0 = 0.0 + ai * _clip(ur + s0 * ai, lower, upper)
-            if phi0 >= bi:  # the first breakpoint at which phi reaches b
-                lam_lo, phi_lo, lam_hi, phi_hi = 0.0, 0.0 + ai * u0, s0, phi0
-            else:
-                lam_lo, phi_lo, lam_hi, phi_hi = s0, phi0, s1, 0.0 + ai * corner
-            slope = (phi_hi - phi_lo) / (lam_hi - lam_lo) if lam_hi > lam_lo else 0.0
-            lam = lam_lo + (bi - phi_lo) / slope if slope > 0 else lam_hi
-            ui = _clip(ur + lam * ai, lower, upper)
-        term = ai * ui
-        ok = (ok and term - bi >= -tol * (1.0 + abs(bi) + abs(term)) and ui >= lower - tol * (1.0 + abs(lower))
+            lam, ui = _search_scalar(ur, ai, bi, corner, lower, upper)
+            if not _meets_scalar(a[i], b[i], ui):  # rounding in u_ref + lambda a: again from the answer
+                again = _search_scalar(ui, ai, bi, corner, lower, upper)[1]
+                ui = again if _meets_scalar(a[i], b[i], again) else corner
+        ok = (ok and _meets_scalar(a[i], b[i], ui) and ui >= lower - tol * (1.0 + abs(lower))
               and ui <= upper + tol * (1.0 + abs(upper)))
-        u[i], feasible[i], multiplier[i] = ui if ok else u0, ok, 2.0 * lam
+        u[i], feasible[i], multiplier[i] = ui if ok else u0, ok, 2.0 * lam * scale
 
 
 @kernel(error_model="numpy")  # x / 0 is +-inf or NaN, as numpy's
@@ -195,7 +288,9 @@ def _scalar_input(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
     binding constraint's multiplier from stationarity ``2 (u - u_ref) = mu_k a_k``. The same
     rounded operations as numpy's: the tightest bounds are its ``argmax`` / ``argmin`` (the first,
     a NaN before all), met with the box by ``np.maximum`` / ``np.minimum`` (a NaN propagates, on a
-    tie the bound of the constraint)."""
+    tie the bound of the constraint). The answer is checked in normalised units
+    (:func:`_meets_scalar`); normalising would not change it: ``b_k / a_k`` is the ratio of the
+    normalised row ``(+-1, b_k / |a_k|)`` to the bit (IEEE rounding is sign-symmetric)."""
     tol = FEASIBILITY_TOLERANCE
     for i in range(u_ref.size):
         ur, k_lo, k_hi, low, high, sound = u_ref[i], 0, 0, -np.inf, np.inf, True
@@ -219,8 +314,7 @@ def _scalar_input(u_ref, a, b, lower, upper, u, feasible, active, multiplier):
             multiplier[i, k_hi] = 2.0 * (ui - ur) / a[i, k_hi]
         binds = False
         for k in range(a.shape[1]):
-            term = a[i, k] * ui
-            ok = ok and term - b[i, k] >= -tol * (1.0 + abs(b[i, k]) + abs(term))
+            ok = ok and _meets_scalar(a[i, k], b[i, k], ui)
             binds = binds or multiplier[i, k] > 0
         ok = ok and ui >= lower - tol * (1.0 + abs(lower)) and ui <= upper + tol * (1.0 + abs(upper))
         u[i], feasible[i], active[i] = ui if ok else box, ok, not (lo_i <= hi_i and sound) or binds
@@ -243,9 +337,15 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
     One input is solved by compiled loops over the rows (:func:`_single_scalar`,
     :func:`_scalar_input`), one constraint on several inputs by numpy (:func:`_single_constraint`).
 
+    Feasibility is decided, and every answer checked (:func:`verified`), in normalised units:
+    each constraint over its norm, so that its slack is a distance whatever the rows' scale.
+    Where ``|u_ref|`` is far larger than the box, ``u_ref + lambda a`` rounds at the size of
+    ``u_ref`` (1e-8 at 1e8): an answer that misses its constraint so is solved again from itself
+    (:func:`_single_constraint`), so a feasible problem is not called infeasible for it.
+
     The multipliers ``(batch, K)`` are those of the stated problem (stationarity
     ``2 (u - u_ref) = A^T mu + box terms``). Every answer is checked against its constraints
-    (:func:`verified`) before it is called feasible. Where no admissible ``u`` meets every constraint,
+    before it is called feasible. Where no admissible ``u`` meets every constraint,
     ``feasible`` is False, ``u`` is ``clip(u_ref)`` and :class:`SafetyFilter` applies the
     system's fallback control instead. Other shapes need the general backend :func:`solve_qp_daqp`.
     """
@@ -275,31 +375,43 @@ def solve_qp_daqp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.nda
 
     ``u_ref: (batch, m)``, ``A: (batch, K, m)``, ``b: (batch, K)``. daqp (dual active set, MIT
     licence) solves one small dense QP per episode: a Python loop over the batch, so this is the
-    general path, not the fast one. Infeasible rows are flagged and keep ``clip(u_ref)``.
+    general path, not the fast one. Each constraint is divided by its norm first
+    (:func:`_normalised`: daqp's tolerances are absolute, and rows of norm 1e-6 passed them with
+    ``u_ref`` itself); a zero row is met iff ``b_k <= 0`` and is not given to daqp. An answer that
+    misses its (normalised) constraints by rounding, ``|u_ref|`` far larger than the box, is
+    solved again from itself. The multipliers are those of the stated rows. Every answer is
+    checked (:func:`verified`); infeasible rows are flagged and keep ``clip(u_ref)``.
     """
     import daqp
     batch, k, m = A.shape
     if u_ref.shape != (batch, m) or b.shape != (batch, k):
         raise ShapeError(f"u_ref must be (batch, m) = ({batch}, {m}) and b (batch, K) = ({batch}, {k}); "
                          f"got {u_ref.shape} and {b.shape}")
+    An, bn, norm = _normalised(A, b)
+    zero = ~np.any(An != 0, axis=2)
     H = 2.0 * np.eye(m)
     upper = np.r_[u_max, np.full(k, np.inf)]
     lower = np.broadcast_to(np.r_[u_min, np.zeros(k)], (batch, m + k)).copy()
-    lower[:, m:] = b
-    f = -2.0 * u_ref
+    lower[:, m:] = np.where(zero, -np.inf, bn)  # a zero row binds nothing where b <= 0
     sense = np.zeros(m + k, dtype=np.intc)
     u = np.clip(u_ref, u_min, u_max)
-    feasible = np.ones(batch, bool)
+    feasible = ~np.any(zero & ~(bn <= 0), axis=1)
     lam = np.zeros((batch, k))
-    for i in range(batch):
-        x, _, flag, info = daqp.solve(H, f[i], A[i], upper, lower[i], sense, primal_tol=1e-12)
+    for i in np.flatnonzero(feasible):
+        x, _, flag, info = daqp.solve(H, -2.0 * u_ref[i], An[i], upper, lower[i], sense, primal_tol=1e-12)
         if flag == 1:
-            u[i] = x
+            u[i] = np.clip(x, u_min, u_max)  # daqp's may lie outside by rounding
             lam[i] = -info["lam"][m:]  # daqp's sign convention for lower bounds is negative
         else:
             feasible[i] = False
+    for i in np.flatnonzero(feasible & ~_meets(An, bn, u).all(axis=1)):  # again from the rounded answer
+        x, _, flag, _ = daqp.solve(H, -2.0 * u[i], An[i], upper, lower[i], sense, primal_tol=1e-12)
+        if flag == 1:
+            u[i] = np.clip(x, u_min, u_max)
     active = feasible & np.any(lam > 0, axis=1)
-    return verified(QPSolution(u=u, feasible=feasible, active=active, multiplier=lam), u_ref, A, b, u_min, u_max)
+    sol = _verified_normalised(QPSolution(u=u, feasible=feasible, active=active, multiplier=lam), u_ref, An, bn,
+                               u_min, u_max)
+    return sol._replace(multiplier=lam / norm)
 
 
 def _changed(u, u_ref, lower, upper) -> np.ndarray:
@@ -509,6 +621,27 @@ def _applied(u_qp, ok, fallback, u_ref, lower, upper, u, active):
             changed = changed or abs(value - clip(u_ref[i, c], lower[c], upper[c])) > (
                 FEASIBILITY_TOLERANCE * (1.0 + abs(value)))
         active[i] = not ok[i] or changed
+
+
+def _check_speed_input(system: ControlAffineSystem) -> None:
+    """Refuse a system whose input does not move its position directly: ``J(x) g(x) = 0``
+    (``J = position_jacobian``, ``(batch, 2, n)``; ``g: (batch, n, m)``) at both probe states
+    ``x = 0`` and ``x = 1`` (every entry), where the path filter needs ``p_dot = J (f + g u)`` to
+    depend on ``u``."""
+    name = type(system).__name__
+    x = np.zeros((2, system.state_dim))
+    x[1] = 1.0
+    jac, g = np.asarray(system.position_jacobian(x), dtype=float), np.asarray(system.g(x), dtype=float)
+    if jac.shape != (2, 2, system.state_dim) or g.shape != (2, system.state_dim, system.input_dim):
+        raise ShapeError(f"{name}.position_jacobian(x) and g(x) must give (batch, 2, n) = (2, 2, {system.state_dim}) "
+                         f"and (batch, n, m) = (2, {system.state_dim}, {system.input_dim}); got {jac.shape} and "
+                         f"{g.shape}")
+    if np.all(np.einsum("bpn,bnm->bpm", jac, g) == 0):
+        raise ConfigError(f"PathFilter needs an input that sets the planar velocity (a speed, as RoadVehicle1D's: "
+                          f"velocity(x, u) = v0(x) + v1(x) u); {name}'s input does not move its position directly "
+                          "(position_jacobian(x) @ g(x) = 0 at x = 0 and x = 1: an acceleration, say), so the path "
+                          "under a held input is not p(x) + tau velocity(x, u). For an acceleration input use "
+                          "SafetyFilter(relative_degree=2).")
 
 
 @kernel
@@ -773,7 +906,12 @@ class PathFilter:
     fallback control. Compiled (numba), one episode at a time.
 
     The path is exact for vehicles whose planar velocity is constant under a held input (the
-    road vehicle); for others it extrapolates the present velocity along a straight line.
+    road vehicle); for others it extrapolates the present velocity along a straight line. The
+    input must set that velocity (a speed): a system whose input does not enter the position's
+    derivative, ``position_jacobian(x) @ g(x) = 0`` (an acceleration, as a double integrator's,
+    whose path under a held input is a parabola), is refused at construction
+    (:class:`sparc.errors.ConfigError`); :class:`SafetyFilter` with ``relative_degree=2`` filters
+    such an input.
     """
 
     system: ControlAffineSystem
@@ -786,6 +924,7 @@ class PathFilter:
         if self.system.input_dim != 1:
             raise ValueError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
                              f"input_dim={self.system.input_dim}")
+        _check_speed_input(self.system)
         if isinstance(self.bisections, bool) or not isinstance(self.bisections, int) or self.bisections < 0:
             raise ValueError(f"bisections must be an int >= 0; got {self.bisections!r}")
 
