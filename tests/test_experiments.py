@@ -78,7 +78,7 @@ def test_evaluate_refuses_a_fit_for_another_scenario(study):
 def test_cli_reproduce_and_bad_input(tmp_path, capsys):
     assert main(["reproduce", "--episodes", "0", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == ["sparc: error: PaperStudyConfig.episodes must be an integer >= 1; got 0"]
+    assert err == ["sparc: error: --episodes must be an integer >= 1; got 0"]
     assert main(["evaluate", "--fitted", str(tmp_path / "missing.sparc"), "--out", str(tmp_path), "--quiet"]) == 2
     assert "fitted file not found" in capsys.readouterr().err
 

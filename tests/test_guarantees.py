@@ -14,13 +14,13 @@ from sparc.metrics import EpisodeSummary
 from sparc.mlp import TrainConfig
 from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario, CrosswalkScenario2D
 from sparc.safety import SafetyFilter
+from sparc.monitor import OpenLoopMonitor
 from sparc.simulation import simulate
 from sparc.studies.baselines import (
     ACIController,
     DecoupledController,
     DecoupledPredictor,
     OneStepCalibrator,
-    OpenLoopMonitor,
     ReachableSetController,
     StepIndexCalibrator,
     StepIndexSPARC,
@@ -158,7 +158,11 @@ def test_recalibration_stops_at_the_iteration_cap_and_reports_it(short_scenario)
     out = recalibrate(short_scenario, pred, cal, 0.3, lambda r: given.append(r) or ReferenceController(),
                       trajectories=60, seed=2, tol=1e-9, max_iterations=1)
     assert out.iterations == 1 and len(out.images) == 1 and out.converged == (out.changes[0] <= 1e-9)
-    np.testing.assert_array_equal(given, [cal.radius(0.3)])  # rollouts ran under the open-loop radius
+    np.testing.assert_array_equal(given[0], cal.radius(0.3))  # the iteration's rollouts: the open-loop radius
+    # without convergence, the radius returned was deployed on fresh rollouts and checked there
+    assert out.converged or [c["radius"].tolist() for c in out.checks] == [r.tolist() for r in given[1:]]
+    last = out.checks[-1] if out.checks else None
+    assert out.converged or out.radius is None or (last["holds"] and np.all(last["image"] <= out.radius))
     assert relative_change([np.inf, 2.0], [1.0, 2.0]) == np.inf and relative_change([0.0], [0.0]) == 0.0
 
 
@@ -400,7 +404,7 @@ def test_cli_parser_and_error_path(tmp_path, capsys):
     from sparc.cli import main
 
     assert main(["study", "guarantees", "--episodes", "0", "--out", str(tmp_path), "--quiet", "--workers", "1"]) == 2
-    assert "sparc: error: PaperStudyConfig.episodes must be an integer >= 1; got 0" in capsys.readouterr().err
+    assert "sparc: error: --episodes must be an integer >= 1; got 0" in capsys.readouterr().err
 
 
 def test_near_vehicle_coverage_on_constructed_episodes():

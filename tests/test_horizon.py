@@ -15,7 +15,7 @@ from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario
 from sparc.pipeline import FittedSPARC
 from sparc.safety import SafetyFilter
 from sparc.simulation import simulate
-from sparc.studies.baselines import OpenLoopMonitor
+from sparc.monitor import OpenLoopMonitor
 from sparc.studies.paper import PaperStudyConfig, _controllers
 from sparc.studies.report import claims, table_rows
 
@@ -287,7 +287,9 @@ def test_authors_benchmark_fits_beside_evaluation_with_the_same_results(tmp_path
         docs[workers] = json.loads((tmp_path / workers / "authors.json").read_text())
     for n in ("1", "2"):
         serial, pooled = (docs[w]["studies"][n] for w in ("1", "2"))
-        assert serial["controllers"] == pooled["controllers"] and serial["closed_loop"] == pooled["closed_loop"]
+        untimed = [{key: {k: v for k, v in cl.items() if k != "seconds"} for key, cl in doc["closed_loop"].items()}
+                   for doc in (serial, pooled)]
+        assert serial["controllers"] == pooled["controllers"] and untimed[0] == untimed[1]
         assert set(serial["timings_s"]) == set(pooled["timings_s"])
 
     fit, progress = paper._fit, {}

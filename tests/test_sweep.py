@@ -172,7 +172,7 @@ def test_cli(serial, tmp_path, capsys):
     from sparc.cli import main
 
     assert main(["sweep", str(tmp_path / "tiny.toml"), "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"]) == 2
-    assert capsys.readouterr().err.startswith("sparc: error: workers applies to a LocalCluster; got workers=2")
+    assert capsys.readouterr().err.startswith("sparc: error: --workers applies to local processes or a LocalCluster")
 
 
 def test_dask_executor_errors(monkeypatch):

@@ -1,14 +1,42 @@
-"""The ``sparc`` command: parses arguments into a config and calls the study that runs it."""
+"""The ``sparc`` command: parses arguments into a config and calls the study that runs it.
+
+Every option is checked (:func:`check_args`) before any work (collection, training, simulation):
+bad input prints one line ``sparc: error: ...`` naming the option, what was expected and what was
+received, and exits with status 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import logging
+import os
+import socket
 import sys
 from pathlib import Path
+from urllib.parse import urlsplit
 
-__all__ = ["main"]
+__all__ = ["check_args", "main"]
+
+#: Seconds ``--scheduler``'s address is given to accept a connection.
+SCHEDULER_TIMEOUT = 2.0
+#: Integer options (by their ``dest``) and their least value; a command without one skips it.
+_INTEGERS = {"episodes": 1, "epochs": 1, "train_trajectories": 1, "workers": 1, "threads": 1,
+             "closed_loop_trajectories": 1, "open_loop_episodes": 0, "horizon": 1, "reference": 1, "stream": 1,
+             "shift": 1, "runs": 1, "seed": 0, "history": 2, "folds": 2}
+#: Options that configure the closed-loop calibration, which ``--closed-loop`` turns on.
+_CLOSED_LOOP_OPTIONS = ("closed_loop_trajectories", "closed_loop_weighting", "robust")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, whose errors (an unknown option, a value of the wrong type) are one line too."""
+
+    def error(self, message):
+        raise _UsageError(f"{message} (`{self.prog} --help` lists the options)")
+
+
+class _UsageError(ValueError):
+    pass
 
 
 def _common(p: argparse.ArgumentParser, out: str) -> None:
@@ -24,11 +52,13 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
     p.add_argument("--threads", type=int, help="PyTorch threads of the main process, for training (default: PyTorch's)")
     p.add_argument("--closed-loop", action="store_true",
                    help="calibrate the calibrated controllers in closed loop (sparc.closed_loop: rollouts of the "
-                        "deployed controller until the radius settles, then certified on fresh ones)")
-    p.add_argument("--closed-loop-trajectories", type=int, help="rollouts per closed-loop iteration "
+                        "deployed controller until the radius settles, then certified on fresh ones; the authors' "
+                        "benchmark does so by default)")
+    p.add_argument("--closed-loop-trajectories", type=int, help="closed loop: rollouts per iteration "
                    "(default: the calibration trajectories)")
     p.add_argument("--closed-loop-weighting", choices=("episode", "length"),
-                   help="horizon_agent score: one drawn pair per episode, or length-weighted for the pooled event")
+                   help="closed loop, horizon_agent score: one drawn pair per episode, or length-weighted for the "
+                        "pooled event")
     p.add_argument("--robust", action="store_true", help="closed loop: deploy the robust radius at every iteration")
     p.add_argument("--open-loop-episodes", type=int,
                    help="episodes on which each calibrated row's open-loop coverage is measured (0: none; default 5000)")
@@ -38,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
     from sparc.studies import alarm, guarantees, sweep
     from sparc.studies import real as real_study
 
-    parser = argparse.ArgumentParser(prog="sparc", description="Prediction-based safe control with conformal regions.")
+    parser = _Parser(prog="sparc", description="Prediction-based safe control with conformal regions.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command")
     rep = sub.add_parser("reproduce", help="collect, train, calibrate and evaluate the paper's crosswalk study")
@@ -99,7 +129,7 @@ def _config(args):
     if args.open_loop_episodes is not None:
         changes["open_loop_episodes"] = args.open_loop_episodes
     config = base.replace(**changes)
-    if args.closed_loop or args.robust or args.closed_loop_trajectories or args.closed_loop_weighting:
+    if args.closed_loop or any(_given(args, name) for name in _CLOSED_LOOP_OPTIONS):
         config = config.replace(closed_loop=_closed_loop(args, config))
     return config
 
@@ -109,7 +139,7 @@ def _closed_loop(args, config):
     from sparc.studies.paper import authors_closed_loop
 
     base = authors_closed_loop(config)
-    n = args.closed_loop_trajectories or config.cal_trajectories
+    n = config.cal_trajectories if args.closed_loop_trajectories is None else args.closed_loop_trajectories
     weighting = args.closed_loop_weighting or ("length" if getattr(args, "benchmark", None) == "authors" else "episode")
     return ClosedLoopConfig(trajectories=n, certify_trajectories=2 * n, weighting=weighting, robust=args.robust,
                             seed=base.seed)
@@ -143,9 +173,154 @@ def _reproduce(args) -> int:
 
 def _counts(text: str, option: str) -> tuple[int, ...]:
     try:
-        return tuple(int(c) for c in text.split(","))
+        counts = tuple(int(c) for c in text.split(","))
     except ValueError:
         raise ValueError(f"{option} must be comma-separated integers such as 1,3,9; got {text!r}") from None
+    if min(counts) < 1:
+        raise ValueError(f"{option} must be comma-separated integers >= 1 such as 1,3,9; got {text!r}")
+    return counts
+
+
+def _alphas(text: str) -> tuple[float, ...]:
+    try:
+        alphas = tuple(float(a) for a in text.split(","))
+    except ValueError:
+        raise ValueError(f"--alphas must be comma-separated numbers such as 0.15,0.5; got {text!r}") from None
+    if not all(0.0 < a < 1.0 for a in alphas):
+        raise ValueError(f"--alphas must be comma-separated numbers in the open interval (0, 1) such as 0.15,0.5; "
+                         f"got {text!r}")
+    return alphas
+
+
+def _option(dest: str) -> str:
+    return "--" + dest.replace("_", "-")
+
+
+def _given(args, dest: str) -> bool:
+    """The option ``dest`` was given (``store_true`` ones: set)."""
+    value = getattr(args, dest, None)
+    return value is not None and value is not False
+
+
+def _check_out(path: Path, option: str = "--out") -> None:
+    """``path`` is a directory or can be made one: neither it nor a parent is a file, the first
+    existing one is writable."""
+    for at in (path, *path.parents):
+        if not os.path.lexists(at):
+            continue
+        if at.is_dir():
+            if not os.access(at, os.W_OK | os.X_OK):
+                raise ValueError(f"{option} must be a directory this user can write into; got {str(path)!r}"
+                                 + ("" if at == path else f", below {str(at)!r}") + ", which is not writable")
+            return
+        what = "a file" if at.exists() else "a broken symbolic link"
+        raise ValueError(f"{option} must be a directory (existing or to be made); got {str(path)!r}"
+                         + (f", which is {what}" if at == path else f", below {str(at)!r}, which is {what}, not a "
+                            "directory"))
+
+
+def _check_file(path: Path, option: str, kind: str, what: str) -> None:
+    """``path`` is an existing file (``kind``: ``"fitted"``, ``"sweep"``), or not a directory at least."""
+    if path.is_dir():
+        raise ValueError(f"{option} must be {what}; got {str(path)!r}, which is a directory")
+    if not path.exists():
+        raise FileNotFoundError(f"{option} must be {what}; got {str(path)!r}: {kind} file not found")
+
+
+def _check_scheduler(address: str) -> None:
+    """A TCP connection to a Dask scheduler's ``address`` opens within :data:`SCHEDULER_TIMEOUT` s
+    (``tcp://``, ``tls://``, ``ws://``, ``wss://`` or ``host:port``; other protocols are left to Dask)."""
+    expected = "the address of a running Dask scheduler such as tcp://host:8786"
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    if parts.scheme not in ("tcp", "tls", "ws", "wss"):
+        return
+    try:
+        host, port = parts.hostname, parts.port or 8786
+    except ValueError:
+        raise ValueError(f"--scheduler must be {expected}; got {address!r}, whose port is not a number") from None
+    if not host:
+        raise ValueError(f"--scheduler must be {expected}; got {address!r}, which names no host")
+    try:
+        socket.create_connection((host, port), timeout=SCHEDULER_TIMEOUT).close()
+    except socket.timeout:
+        reason = f"no answer within {SCHEDULER_TIMEOUT:g} s"
+    except socket.gaierror as exc:
+        reason = f"unknown host: {exc.strerror}"
+    except OSError as exc:
+        reason = (exc.strerror or type(exc).__name__).lower()
+    else:
+        return
+    raise ValueError(f"--scheduler must be {expected}; got {address!r}, where nothing accepts connections "
+                     f"({host}:{port}: {reason})")
+
+
+def _closed_loop_checks(args) -> None:
+    authors = getattr(args, "benchmark", None) == "authors"
+    open_loop = authors and args.open_loop_calibration
+    if open_loop and args.closed_loop:
+        raise ValueError("--closed-loop and --open-loop-calibration contradict each other; got both")
+    on = args.closed_loop or (authors and not open_loop)
+    for dest in _CLOSED_LOOP_OPTIONS:
+        if _given(args, dest) and not on:
+            value = getattr(args, dest)
+            given = _option(dest) + ("" if value is True else f" {value}")
+            if open_loop:
+                raise ValueError(f"{_option(dest)} configures the closed-loop calibration, which "
+                                 f"--open-loop-calibration turns off; got {given} with --open-loop-calibration")
+            raise ValueError(f"{_option(dest)} configures the closed-loop calibration, which --closed-loop turns on; "
+                             f"got {given} without --closed-loop")
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Every check of the parsed ``args`` that needs no work: counts, levels, paths, option
+    combinations, the scheduler's reachability. Raises ValueError (FileNotFoundError for a missing
+    file) naming the option, what was expected and what was received."""
+    from sparc._validation import check_alpha, check_positive, check_positive_int
+
+    for dest, minimum in _INTEGERS.items():
+        if getattr(args, dest, None) is not None:
+            check_positive_int(getattr(args, dest), _option(dest), minimum=minimum)
+    if isinstance(getattr(args, "pedestrians", None), int):  # the alarm's count (the authors' are a list)
+        check_positive_int(args.pedestrians, "--pedestrians")
+    elif isinstance(getattr(args, "pedestrians", None), str):
+        _counts(args.pedestrians, "--pedestrians")
+    if isinstance(getattr(args, "counts", None), str):
+        _counts(args.counts, "--counts")
+    for dest in ("delta", "alpha"):
+        if getattr(args, dest, None) is not None:
+            check_alpha(getattr(args, dest), _option(dest))
+    alphas = getattr(args, "alphas", None)
+    if isinstance(alphas, str):
+        _alphas(alphas)
+    elif alphas is not None:
+        for a in alphas:
+            check_alpha(a, "each of --alphas")
+    if getattr(args, "dt", None) is not None:
+        check_positive(args.dt, "--dt")
+    for h in getattr(args, "horizons", None) or ():
+        check_positive(h, "each of --horizons")
+    if hasattr(args, "closed_loop"):
+        _closed_loop_checks(args)
+    if getattr(args, "fitted", None) is not None:
+        _check_file(args.fitted, "--fitted", "fitted", "a saved fit (a file such as OUT/fitted.sparc)")
+    if args.command == "sweep":
+        _check_file(args.config, "sparc sweep CONFIG", "sweep", "a sweep file (TOML; docs/sweeps.md)")
+        if args.scheduler is not None and args.workers is not None:
+            raise ValueError(f"--workers applies to local processes or a LocalCluster (--cluster local); got "
+                             f"--workers {args.workers} with --scheduler {args.scheduler}, whose workers are the "
+                             "`dask worker` processes started for it")
+    if getattr(args, "study", None) == "alarm" and args.pedestrian_model is not None and args.scenario != "authors":
+        given = "without --scenario" if args.scenario is None else f"with --scenario {args.scenario}"
+        raise ValueError(f"--pedestrian-model applies to --scenario authors; got --pedestrian-model "
+                         f"{args.pedestrian_model} {given}")
+    if args.command == "sweep":
+        from sparc.studies.sweep import out_dir
+
+        _check_out(out_dir(args))
+    elif getattr(args, "out", None) is not None:
+        _check_out(args.out)
+    if args.command == "sweep" and args.scheduler is not None:  # last: the only check that waits
+        _check_scheduler(args.scheduler)
 
 
 def _pedestrians(args) -> int:
@@ -162,11 +337,7 @@ def _authors(args) -> int:
     from sparc.models.scenarios import AuthorsScenario
     from sparc.studies import paper as experiments
 
-    counts = _counts(args.pedestrians, "--pedestrians")
-    try:
-        alphas = tuple(float(a) for a in args.alphas.split(","))
-    except ValueError:
-        raise ValueError(f"--alphas must be comma-separated numbers such as 0.15,0.5; got {args.alphas!r}") from None
+    counts, alphas = _counts(args.pedestrians, "--pedestrians"), _alphas(args.alphas)
     controllers = experiments.AUTHORS_CONTROLLERS if args.controllers is None else tuple(args.controllers.split(","))
     config = _config(args).replace(alpha_sweep=(), alphas=alphas, horizon=args.horizon, controllers=controllers,
                                    scenario=AuthorsScenario(pedestrian_model=args.pedestrian_model))
@@ -181,9 +352,14 @@ def _authors(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point. Bad input prints one line ``sparc: error: ...`` and exits with status 2."""
+    """Entry point. Bad input prints one line ``sparc: error: ...`` and exits with status 2: every
+    option is checked (:func:`check_args`) before any work."""
     parser = _parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except _UsageError as exc:
+        print(f"sparc: error: {exc}", file=sys.stderr)
+        return 2
     if args.version:
         from sparc import __version__
 
@@ -194,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.WARNING if getattr(args, "quiet", False) else logging.INFO, format="%(message)s")
     try:
+        check_args(args)
         return args.handler(args)
     except (ValueError, TypeError, FileNotFoundError, ImportError) as exc:
         print(f"sparc: error: {exc}", file=sys.stderr)

@@ -23,7 +23,12 @@ Betting functions (each an average of test martingales, hence one):
 
 What to feed matters more than the bet: one score per episode, but the episode's *mean* score
 over its windows has far less variance than one drawn window's and detects a shift several times
-sooner (``sparc study alarm``).
+sooner (``sparc study alarm``). :func:`episode_scores` gives both from an episode's multi-step
+residuals (:data:`EPISODE_STATISTICS`).
+
+The open-loop reference: :class:`OpenLoopMonitor` drives the reference control and only reports
+another controller's regions, so the episodes it yields are those the calibration's
+exchangeability argument is about (the coverage promised, and the null of the alarm).
 """
 
 from __future__ import annotations
@@ -33,10 +38,15 @@ import bisect
 import numpy as np
 
 from sparc._validation import as_array, check_alpha, check_choice
+from sparc.control import Action, Controller
+from sparc.errors import ShapeError
 
-__all__ = ["BETTINGS", "ConformalTestMartingale", "first_alarm"]
+__all__ = ["BETTINGS", "EPISODE_STATISTICS", "ConformalTestMartingale", "OpenLoopMonitor", "episode_scores",
+           "first_alarm"]
 
 BETTINGS = ("power", "tail")
+#: The per-episode statistics of :func:`episode_scores`.
+EPISODE_STATISTICS = ("drawn", "mean")
 
 
 def _logmeanexp(x: np.ndarray) -> float:
@@ -128,3 +138,74 @@ def first_alarm(reference, stream, *, delta: float = 0.01, betting: str = "power
         if monitor.update(s):
             return i + 1
     return None
+
+
+def episode_scores(residuals, lengths, scales, statistic: str = "mean", *, seed: int | None = None) -> np.ndarray:
+    """One score per episode from its multi-step residuals: the input of :class:`ConformalTestMartingale`.
+
+    ``residuals: (K, W, N, k, 2)`` (m/s; :func:`sparc.data.residuals` of a ``k``-step predictor,
+    or :func:`sparc.closed_loop.closed_loop_residuals`), ``lengths: (K,)`` the steps before each
+    episode finished, ``scales: (k, 2)`` the ``"horizon_agent"`` calibrator's ``s_{j,c}``
+    (:class:`sparc.conformal.HorizonCalibrator`). The window score of agent ``n`` at step ``t``
+    is ``S_{t,n} = max_{j,c} |e_{t,n,j,c}| / s_{j,c}``, over the ``W_i = min(L_i, W)`` windows
+    before episode ``i`` ended; ``statistic``:
+
+    * ``"drawn"``: ``S`` at one step drawn uniformly from ``t < W_i`` and one agent drawn
+      uniformly (from ``seed``, required), the calibration's own score;
+    * ``"mean"`` (default): the mean of ``S`` over those windows and every agent.
+
+    Returns ``(K,)``. Any statistic of whole episodes is exchangeable across exchangeable
+    episodes, so either keeps the martingale's guarantee; the mean has far less variance than one
+    draw and detects a shift sooner.
+
+    >>> res = np.ones((2, 3, 1, 2, 2)); res[1] *= 3.0
+    >>> episode_scores(res, [3, 1], np.full((2, 2), 2.0)).tolist()
+    [0.5, 1.5]
+    """
+    res = as_array(residuals, "residuals", ndim=5)
+    episodes, windows, agents, horizon = res.shape[:4]
+    if res.shape[4] != 2:
+        raise ShapeError(f"residuals must have shape (K, W, N, k, 2); got {res.shape}")
+    lengths = as_array(lengths, "lengths", shape=(episodes,))
+    if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
+        raise ValueError(f"lengths must be whole numbers of steps >= 1, one per episode; got {lengths.tolist()}")
+    scales = as_array(scales, "scales", shape=(horizon, 2))
+    statistic = check_choice(statistic, "statistic", EPISODE_STATISTICS)
+    per = (np.abs(res) / scales).max(axis=(3, 4))  # (K, W, N)
+    live = np.minimum(lengths, windows).astype(int)
+    if statistic == "drawn":
+        if seed is None:
+            raise TypeError("episode_scores(statistic='drawn') needs seed= for its (step, agent) draws; got None")
+        rng = np.random.default_rng(seed)
+        step, agent = rng.integers(live), rng.integers(agents, size=episodes)
+        return per[np.arange(episodes), step, agent]
+    valid = np.arange(windows)[None, :] < live[:, None]
+    return np.where(valid[:, :, None], per, 0.0).sum(axis=(1, 2)) / (live * agents)
+
+
+class OpenLoopMonitor(Controller):
+    """Drive ``u_ref`` unchanged and report ``inner``'s regions: the calibration's open-loop coverage.
+
+    The vehicle then behaves as in the calibration data (constant speed), so the coverage the
+    simulation measures is the one the calibration's exchangeability argument promises. The
+    collision rate is the reference controller's. Both regions of ``inner``'s action are passed
+    on: the one-step ``region`` and, for multi-step regions, ``horizon_region``. ``reset`` and
+    ``observe`` reach ``inner`` (an ACI monitor adapts to the open-loop misses).
+    """
+
+    def __init__(self, inner: Controller):
+        if not isinstance(inner, Controller):
+            raise TypeError(f"inner must be a sparc.control.Controller; got {type(inner).__name__}")
+        self.inner = inner
+        self.name = f"{inner.name}_open_loop"
+        self.score, self.alpha, self.history = inner.score, inner.alpha, inner.history
+
+    def reset(self, batch):
+        self.inner.reset(batch)
+
+    def act(self, obs):
+        action = self.inner.act(obs)
+        return Action(u=obs.u_ref, region=action.region, horizon_region=action.horizon_region)
+
+    def observe(self, obs, action, y_next):
+        self.inner.observe(obs, action, y_next)

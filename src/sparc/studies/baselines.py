@@ -13,8 +13,7 @@ carries (DESIGN 3.4, 3.5, 3.8):
 * closed-loop recalibration lives in the core (:mod:`sparc.closed_loop`, used by the fit pipeline);
   its names are re-exported here for the studies that compare it with the baselines.
 * :class:`ACIController` (adaptive conformal inference; Gibbs & Candes 2021, Dixit et al. 2023).
-* :class:`OpenLoopMonitor`: drive the reference control and only report another controller's
-  regions, which measures a calibration's coverage where its exchangeability assumption holds.
+* the open-loop reference, :class:`sparc.monitor.OpenLoopMonitor`, lives in the core.
 """
 
 from __future__ import annotations
@@ -38,7 +37,6 @@ __all__ = [
     "DecoupledController",
     "DecoupledPredictor",
     "OneStepCalibrator",
-    "OpenLoopMonitor",
     "ReachableSetController",
     "RecalibrationResult",
     "StepIndexCalibrator",
@@ -417,31 +415,3 @@ class ACIController(_BoxFilterController):
 
     def describe(self) -> dict:
         return {**super().describe(), "eta": self.eta}
-
-
-# ----------------------------------------------------------------------------------------- monitors
-
-class OpenLoopMonitor(Controller):
-    """Drive ``u_ref`` unchanged and report ``inner``'s regions: the calibration's open-loop coverage.
-
-    The vehicle then behaves as in the calibration data (constant speed), so the coverage the
-    simulation measures is the one the calibration's exchangeability argument promises. The
-    collision rate is the reference controller's. Both regions of ``inner``'s action are passed
-    on: the one-step ``region`` and, for multi-step regions, ``horizon_region``. ``reset`` and
-    ``observe`` reach ``inner`` (an ACI monitor adapts to the open-loop misses).
-    """
-
-    def __init__(self, inner: Controller):
-        self.inner = inner
-        self.name = f"{inner.name}_open_loop"
-        self.score, self.alpha, self.history = inner.score, inner.alpha, inner.history
-
-    def reset(self, batch):
-        self.inner.reset(batch)
-
-    def act(self, obs):
-        action = self.inner.act(obs)
-        return Action(u=obs.u_ref, region=action.region, horizon_region=action.horizon_region)
-
-    def observe(self, obs, action, y_next):
-        self.inner.observe(obs, action, y_next)

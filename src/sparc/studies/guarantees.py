@@ -12,7 +12,7 @@ and noise (common random numbers):
   recalibration (``recalibrated_joint``) and adaptive conformal inference (``aci_joint``).
 
 Each row is compared with the guarantee its calibration gives (per episode or per step), in
-closed loop and in open loop (:class:`sparc.studies.baselines.OpenLoopMonitor`: the vehicle keeps its
+closed loop and in open loop (:class:`sparc.monitor.OpenLoopMonitor`: the vehicle keeps its
 reference speed, as in the calibration data). Coverage intervals: Clopper-Pearson for episodes;
 for steps a normal interval clustered by episode (steps of one episode are dependent).
 """
@@ -45,12 +45,12 @@ from sparc.models.pedestrians import CoupledGaussianPedestrian
 from sparc.models.scenarios import CrosswalkScenario
 from sparc.models.vehicles import RoadVehicle1D
 from sparc.pipeline import collect_splits, training_samples
+from sparc.monitor import OpenLoopMonitor
 from sparc.simulation import SimulationResult, shard_seeds, simulate
 from sparc.studies.baselines import (
     ACIController,
     DecoupledController,
     OneStepCalibrator,
-    OpenLoopMonitor,
     ReachableSetController,
     StepIndexCalibrator,
     StepIndexSPARC,

@@ -271,7 +271,7 @@ def _open_loop(config: PaperStudyConfig, ctl: Controller, closed_loop: Controlle
     """``closed_loop`` with the open-loop coverage of ``ctl``'s own event on the same episodes (its
     regions reported while the vehicle drives the reference: :class:`OpenLoopMonitor`), and the
     closed-loop coverage restricted to those episodes."""
-    from sparc.studies.baselines import OpenLoopMonitor
+    from sparc.monitor import OpenLoopMonitor
 
     n = config.episodes if not config.open_loop_episodes else min(config.open_loop_episodes, config.episodes)
     opened = simulate(config.scenario, OpenLoopMonitor(ctl), episodes=n, seed=seed, shard_size=config.shard_size,

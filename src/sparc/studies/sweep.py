@@ -64,7 +64,7 @@ from sparc.studies.paper import PaperStudyConfig
 from sparc.studies.tables import csv_text, markdown, percent
 
 __all__ = ["SweepConfig", "RunSpec", "SweepResult", "SweepError", "load", "expand", "run_sweep", "add_parser",
-           "main_from_args"]
+           "out_dir", "main_from_args"]
 
 log = logging.getLogger("sparc")
 
@@ -249,6 +249,8 @@ def load(path) -> SweepConfig:
             doc = tomllib.load(fh)
     except FileNotFoundError:
         raise FileNotFoundError(f"sweep file not found: {path}") from None
+    except IsADirectoryError:
+        raise FileFormatError(f"{path} is a directory, not a sweep file (TOML)") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path} is not valid TOML: {exc}") from None
     return SweepConfig.from_dict(doc)
@@ -536,15 +538,30 @@ def _quiet_dask() -> None:
     logging.getLogger("distributed").setLevel(logging.WARNING)
 
 
+def out_dir(args: argparse.Namespace) -> Path:
+    """The sweep's output directory: ``--out``, by default ``sweep-results/<sweep file stem>``."""
+    return args.out if args.out is not None else Path("sweep-results") / args.config.stem
+
+
 def main_from_args(args: argparse.Namespace) -> int:
-    """Run ``sparc sweep``: 0 when every run is done, 1 when some failed, 2 on bad input."""
+    """Run ``sparc sweep``: 0 when every run is done, 1 when some failed, 2 on bad input
+    (:func:`sparc.cli.main` checks the options first)."""
     from sparc.execution import dask_executor, local_executor
 
-    out = args.out if args.out is not None else Path("sweep-results") / args.config.stem
+    out = out_dir(args)
     config = load(args.config)
-    if args.scheduler is not None or args.cluster is not None:
+    if args.scheduler is not None:
         _quiet_dask()
-        executor = dask_executor(args.scheduler, args.cluster, workers=args.workers)
+        try:
+            executor = dask_executor(args.scheduler, workers=args.workers)
+        except (ValueError, TypeError, ImportError):
+            raise
+        except Exception as exc:  # the address accepts connections but no Dask scheduler answers there
+            raise ValueError(f"--scheduler must be the address of a running Dask scheduler; got {args.scheduler!r}, "
+                             f"where connecting failed ({type(exc).__name__}: {str(exc)[:200]})") from None
+    elif args.cluster is not None:
+        _quiet_dask()
+        executor = dask_executor(cluster=args.cluster, workers=args.workers)
     else:
         executor = local_executor(args.workers)
     try:
