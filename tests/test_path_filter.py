@@ -144,7 +144,7 @@ def test_path_filter_extrapolates_a_functional_system_along_its_velocity():
 def test_path_filter_rejects_what_it_cannot_do():
     with pytest.raises(ValueError, match="scalar input.*DoubleIntegrator2D has input_dim=2"):
         PathFilter(system=DoubleIntegrator2D(), d_safe=1.0)
-    with pytest.raises(ValueError, match="bisections must be an int >= 0; got -1"):
+    with pytest.raises(ValueError, match="bisections must be an integer >= 0; got -1"):
         PathFilter(system=RoadVehicle1D(), d_safe=1.0, bisections=-1)
     filt = PathFilter(system=RoadVehicle1D(), d_safe=1.0)
     region = BoxRegion(np.zeros((1, 2, 2)), np.zeros(2))

@@ -12,7 +12,7 @@ from numbers import Real
 
 import numpy as np
 
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
 __all__ = ["as_array", "check_alpha", "check_positive_int", "check_choice", "check_bounds"]
 
@@ -26,7 +26,7 @@ def as_array(value, name: str, *, ndim: int | None = None, shape: tuple | None =
     try:
         arr = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"{name} must be numeric array-like; got {type(value).__name__}") from exc
+        raise ConfigTypeError(f"{name} must be numeric array-like; got {type(value).__name__}") from exc
     if ndim is not None and arr.ndim != ndim:
         raise ShapeError(f"{name} must have {ndim} dimensions; got shape {arr.shape}")
     if shape is not None and (arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape))):
@@ -34,7 +34,7 @@ def as_array(value, name: str, *, ndim: int | None = None, shape: tuple | None =
         raise ShapeError(f"{name} must have shape {expected}; got {arr.shape}")
     if finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
-        raise ValueError(f"{name} must be finite; got {bad} NaN or infinite entries")
+        raise ConfigError(f"{name} must be finite; got {bad} NaN or infinite entries")
     return arr
 
 
@@ -51,14 +51,14 @@ def check_bounds(system) -> tuple[np.ndarray, np.ndarray]:
 def check_alpha(alpha, name: str = "alpha") -> float:
     """Return ``alpha`` as a float, requiring ``0 < alpha < 1``."""
     if isinstance(alpha, bool) or not isinstance(alpha, Real) or not 0.0 < float(alpha) < 1.0:
-        raise ValueError(f"{name} must be a number in the open interval (0, 1); got {alpha!r}")
+        raise ConfigError(f"{name} must be a number in the open interval (0, 1); got {alpha!r}")
     return float(alpha)
 
 
 def check_positive_int(value, name: str, *, minimum: int = 1) -> int:
     """Return ``value`` as an int, requiring ``value >= minimum``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}; got {value!r}")
+        raise ConfigError(f"{name} must be an integer >= {minimum}; got {value!r}")
     return int(value)
 
 
@@ -67,12 +67,12 @@ def check_positive(value, name: str, *, allow_zero: bool = False) -> float:
     ok = isinstance(value, Real) and not isinstance(value, bool) and math.isfinite(value)
     if not ok or value < 0 or (value == 0 and not allow_zero):
         bound = ">= 0" if allow_zero else "> 0"
-        raise ValueError(f"{name} must be a finite number {bound}; got {value!r}")
+        raise ConfigError(f"{name} must be a finite number {bound}; got {value!r}")
     return float(value)
 
 
 def check_choice(value, name: str, choices) -> str:
     """Return ``value`` if it is one of ``choices``, else raise naming them."""
     if value not in choices:
-        raise ValueError(f"unknown {name} {value!r}; choose one of {', '.join(map(repr, choices))}")
+        raise ConfigError(f"unknown {name} {value!r}; choose one of {', '.join(map(repr, choices))}")
     return value

@@ -14,6 +14,7 @@ from abc import ABC
 import numpy as np
 
 from sparc._io import jsonable, parameters
+from sparc.errors import ConfigTypeError
 
 __all__ = ["AgentModel"]
 
@@ -33,7 +34,7 @@ class AgentModel(ABC):
         super().__init_subclass__(**kwargs)
         if (not inspect.isabstract(cls) and cls.step is AgentModel.step
                 and cls.sample_velocity is AgentModel.sample_velocity):
-            raise TypeError(f"{cls.__name__} must define sample_velocity (a memoryless model) or step "
+            raise ConfigTypeError(f"{cls.__name__} must define sample_velocity (a memoryless model) or step "
                             "(a model with a state)")
 
     def sample_velocity(self, vehicle_position: np.ndarray, vehicle_velocity: np.ndarray,

@@ -18,7 +18,7 @@ import json
 import numpy as np
 
 from sparc._validation import as_array, check_bounds
-from sparc.errors import ConformanceError, ShapeError
+from sparc.errors import ConfigTypeError, ConformanceError, ShapeError
 
 __all__ = ["check_system", "check_agent", "check_predictor"]
 
@@ -30,7 +30,7 @@ _RTOL, _ATOL = 1e-4, 1e-5
 def _require(obj, label: str, attributes: tuple[str, ...], hint: str) -> None:
     for attr in attributes:
         if not hasattr(obj, attr):
-            raise TypeError(f"{label} must have the attribute {attr!r} ({hint}); got {type(obj).__name__} without it")
+            raise ConfigTypeError(f"{label} must have the attribute {attr!r} ({hint}); got {type(obj).__name__} without it")
 
 
 def _output(label: str, value, symbol: str, shape: tuple) -> np.ndarray:
@@ -38,7 +38,7 @@ def _output(label: str, value, symbol: str, shape: tuple) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise TypeError(f"{label} must return a numeric array of shape {symbol} = {shape}; "
+        raise ConfigTypeError(f"{label} must return a numeric array of shape {symbol} = {shape}; "
                         f"got {type(value).__name__}") from exc
     if arr.shape != shape:
         raise ShapeError(f"{label} must have shape {symbol} = {shape}; got {arr.shape}")
@@ -103,7 +103,7 @@ def check_system(system, *, states=None, batch: int = 8, seed: int = 0) -> None:
              "subclass sparc.systems.ControlAffineSystem, which gives velocity, step and fallback_control")
     n = system.state_dim
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise TypeError(f"{label}.state_dim must be an integer >= 1; got {n!r}")
+        raise ConfigTypeError(f"{label}.state_dim must be an integer >= 1; got {n!r}")
     u_min, u_max = check_bounds(system)
     m = u_min.shape[0]
     if system.input_dim != m:
@@ -192,7 +192,7 @@ def check_agent(agent, *, vehicle_position=None, vehicle_velocity=None, y=None, 
     rng = np.random.default_rng(seed)
     given = (vehicle_position, vehicle_velocity, y)
     if any(v is None for v in given) and any(v is not None for v in given):
-        raise TypeError("give all of vehicle_position, vehicle_velocity and y, or none of them")
+        raise ConfigTypeError("give all of vehicle_position, vehicle_velocity and y, or none of them")
     if y is None:
         inputs = _agent_inputs(rng, batch, agents)
     else:
@@ -232,11 +232,11 @@ def check_agent(agent, *, vehicle_position=None, vehicle_velocity=None, y=None, 
     if hasattr(agent, "to_dict"):
         d = agent.to_dict()
         if not isinstance(d, dict):
-            raise TypeError(f"{label}.to_dict() must return a dict; got {type(d).__name__}")
+            raise ConfigTypeError(f"{label}.to_dict() must return a dict; got {type(d).__name__}")
         try:
             json.dumps(d)
         except (TypeError, ValueError) as exc:
-            raise TypeError(f"{label}.to_dict() must return a JSON-serialisable dict; got {d!r}") from exc
+            raise ConfigTypeError(f"{label}.to_dict() must return a JSON-serialisable dict; got {d!r}") from exc
 
 
 def check_predictor(predictor, *, agents: int = 1, features: int | None = None, windows=None, batch: int = 8,
@@ -257,7 +257,7 @@ def check_predictor(predictor, *, agents: int = 1, features: int | None = None, 
     _require(predictor, label, ("history", "predict"), "see sparc.prediction.Predictor")
     h = predictor.history
     if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1:
-        raise TypeError(f"{label}.history must be an integer >= 1; got {h!r}")
+        raise ConfigTypeError(f"{label}.history must be an integer >= 1; got {h!r}")
     features = 4 + 2 * agents if features is None else features
     if windows is None:
         windows = np.random.default_rng(seed).standard_normal((batch, h, features)).astype(np.float32)
@@ -275,7 +275,7 @@ def check_predictor(predictor, *, agents: int = 1, features: int | None = None, 
         return
     k = predictor.horizon
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
-        raise TypeError(f"{label}.horizon must be an integer >= 1; got {k!r}")
+        raise ConfigTypeError(f"{label}.horizon must be an integer >= 1; got {k!r}")
     _require(predictor, label, ("predict_horizon",), "a predictor with a horizon forecasts k steps")
     name = f"{label}.predict_horizon(windows)"
     ahead = _evaluate(name, predictor.predict_horizon, (windows,), "(batch, N, k, 2)", (b, agents, k, 2))

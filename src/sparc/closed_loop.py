@@ -401,7 +401,7 @@ def recalibrate(scenario: Scenario, predictor: Predictor, calibrator: ConformalC
     check_choice(update, "update", UPDATES)
     check_choice(weighting, "weighting", HorizonCalibrator.WEIGHTINGS)
     if not 0 < beta <= 1:
-        raise ValueError(f"beta must be in (0, 1]; got {beta!r}")
+        raise ConfigError(f"beta must be in (0, 1]; got {beta!r}")
     if calibrator.scores is None:
         raise ConfigError("calibrator must be conformalized (open loop) before recalibrate; got one without scores")
     draw_seed = seed if draw_seed is None else draw_seed
@@ -549,7 +549,7 @@ def certify(scenario: Scenario, controller: Controller, alpha: float, *, episode
     s = sim.summary
     cov = event_coverage(s, event, sim.agents)
     if cov is None:
-        raise ValueError(f"no certification episode had the regions the event {event!r} needs")
+        raise ConfigError(f"no certification episode had the regions the event {event!r} needs")
     others = {}
     for other in ("horizon_agent", "horizon_pooled", "episode"):
         if other != event:

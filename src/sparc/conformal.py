@@ -25,7 +25,7 @@ import numpy as np
 from sparc._compiled import kernel
 from sparc._numerics import clip
 from sparc._validation import as_array, check_alpha, check_choice, check_positive, check_positive_int
-from sparc.errors import IncorrectOrderError, ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, ShapeError
 
 __all__ = [
     "RANK_TOLERANCE",
@@ -70,8 +70,7 @@ def conformal_rank(n: int, alpha):
     >>> conformal_rank(9, np.array([0.2, 0.05, 1.2])).tolist()
     [8, 10, -2]
     """
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-        raise ValueError(f"n must be a non-negative integer; got {n!r}")
+    check_positive_int(n, "n", minimum=0)
     if np.ndim(alpha) == 0:
         alpha = check_alpha(alpha)
     k = np.ceil((int(n) + 1) * (1.0 - np.asarray(alpha, dtype=float)) - RANK_TOLERANCE).astype(np.int64)
@@ -106,11 +105,11 @@ def conformal_quantile(scores, alpha: float, *, on_infinite: str = "inf") -> np.
         raise ShapeError(f"scores must have shape (n,) or (n, d); got {scores.shape}")
     n = scores.shape[0]
     if n == 0:
-        raise ValueError("scores must hold at least one calibration score; got an empty array")
+        raise ConfigError("scores must hold at least one calibration score; got an empty array")
     k = conformal_rank(n, alpha)
     if k > n:
         if on_infinite == "raise":
-            raise ValueError(f"alpha={alpha} needs at least {math.ceil(1 / alpha) - 1} calibration "
+            raise ConfigError(f"alpha={alpha} needs at least {math.ceil(1 / alpha) - 1} calibration "
                              f"scores for a finite region (rank k={k} > n={n})")
         return np.full(scores.shape[1:], np.inf)
     return np.partition(scores, k - 1, axis=0)[k - 1]
@@ -136,7 +135,7 @@ def weighted_conformal_quantile(scores, weights, alpha: float, test_weight: floa
     weights = as_array(weights, "weights", shape=(len(scores),))
     alpha = check_alpha(alpha)
     if np.any(weights < 0) or not test_weight >= 0:
-        raise ValueError(f"weights must be >= 0; got min {weights.min()!r} and test_weight {test_weight!r}")
+        raise ConfigError(f"weights must be >= 0; got min {weights.min()!r} and test_weight {test_weight!r}")
     order = np.argsort(scores, kind="stable")
     cumulative = np.cumsum(weights[order]) / (weights.sum() + float(test_weight))
     reach = np.nonzero(cumulative >= 1.0 - alpha - RANK_TOLERANCE)[0]
@@ -179,7 +178,7 @@ class ConformalCalibrator:
         residuals = check_residuals(train_residuals, "train_residuals")
         scales = np.sqrt(np.mean(residuals ** 2, axis=(0, 1, 2)))
         if not np.all(scales > 0):
-            raise ValueError(f"training residuals must not vanish in any coordinate; got RMS {scales}")
+            raise ConfigError(f"training residuals must not vanish in any coordinate; got RMS {scales}")
         self.scales = scales
         return self
 
@@ -288,12 +287,12 @@ class HorizonCalibrator(ConformalCalibrator):
         self.score = check_choice(score, "score", self.SCORES)
         self.weighting = check_choice(weighting, "weighting", self.WEIGHTINGS)
         if self.weighting == "length" and self.score != "horizon_agent":
-            raise ValueError(f"weighting='length' applies to the 'horizon_agent' score (one draw per episode); "
+            raise ConfigError(f"weighting='length' applies to the 'horizon_agent' score (one draw per episode); "
                              f"got score {self.score!r}")
         self.max_weight: float | None = None  # weighting='length': the most pairs one episode can have
         self.episodes: int | None = None  # weighting='length': calibration episodes behind the pooled scores
         if seed is None and self.score == "horizon_agent":
-            raise TypeError("HorizonCalibrator('horizon_agent') needs seed= for its (step, agent) draws, derived "
+            raise ConfigTypeError("HorizonCalibrator('horizon_agent') needs seed= for its (step, agent) draws, derived "
                             "from the run's seed (its guarantee is marginal over those draws); got None")
         self.seed = None if seed is None else check_positive_int(seed, "seed", minimum=0)
         self.scales = None
@@ -309,7 +308,7 @@ class HorizonCalibrator(ConformalCalibrator):
     def fit(self, train_residuals) -> HorizonCalibrator:
         scales = np.sqrt(np.mean(self._check(train_residuals, "train_residuals") ** 2, axis=(0, 1, 2)))
         if not np.all(scales > 0):
-            raise ValueError(f"training residuals must not vanish at any horizon and coordinate; got RMS {scales}")
+            raise ConfigError(f"training residuals must not vanish at any horizon and coordinate; got RMS {scales}")
         self.scales = scales
         return self
 
@@ -326,7 +325,7 @@ class HorizonCalibrator(ConformalCalibrator):
             lengths = np.full(k, steps)
         lengths = as_array(lengths, "lengths", shape=(k,))
         if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
-            raise ValueError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
+            raise ConfigError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
         windows = np.minimum(lengths, steps).astype(int)
         if self.weighting == "length":  # every live (window, agent) pair
             live = np.arange(steps)[None, :] < windows[:, None]
@@ -341,7 +340,7 @@ class HorizonCalibrator(ConformalCalibrator):
         """Compute and keep the calibration scores (``lengths`` as in :meth:`score_trajectories`;
         needed for ``weighting="length"``)."""
         if self.weighting == "length" and lengths is None:
-            raise ValueError("weighting='length' needs the episodes' lengths (conformalize(residuals, lengths)); "
+            raise ConfigError("weighting='length' needs the episodes' lengths (conformalize(residuals, lengths)); "
                              "got None")
         self.scores = self.score_trajectories(cal_residuals, lengths)
         if self.weighting == "length":
@@ -355,7 +354,7 @@ class HorizonCalibrator(ConformalCalibrator):
         if self.weighting == "length":
             q = weighted_conformal_quantile(self.scores, np.ones(len(self.scores)), alpha, self.max_weight)
             if np.isinf(q) and on_infinite == "raise":
-                raise ValueError(f"alpha={alpha} is out of reach of the weighted calibration scores")
+                raise ConfigError(f"alpha={alpha} is out of reach of the weighted calibration scores")
             return q
         return float(conformal_quantile(self.scores, alpha, on_infinite=on_infinite))
 
@@ -493,7 +492,7 @@ class BoxRegion:
             view.flags.writeable = False
             object.__setattr__(self, name, view)
         if np.any(self.half_width < 0) or np.any(np.isnan(self.half_width)):
-            raise ValueError(f"half_width must be >= 0; got {self.half_width}")
+            raise ConfigError(f"half_width must be >= 0; got {self.half_width}")
         try:
             fits = np.broadcast_shapes(self.half_width.shape, self.centre.shape) == self.centre.shape
         except ValueError:

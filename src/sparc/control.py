@@ -15,6 +15,7 @@ import numpy as np
 from sparc._io import class_parameters, describe, digest
 from sparc._validation import as_array, check_alpha, check_positive
 from sparc.conformal import BoxRegion, ConformalCalibrator, horizon_boxes
+from sparc.errors import ConfigError
 from sparc.prediction import Predictor
 from sparc.safety import FilterResult, PathFilter, SafetyFilter
 
@@ -158,10 +159,10 @@ class SPARCController(Controller):
         horizon = getattr(predictor, "horizon", 1)
         radius = as_array(radius, "radius", finite=False)
         if radius.shape not in ((2,), (horizon, 2)):
-            raise ValueError(f"radius must have shape (2,) or (horizon, 2) = ({horizon}, 2); got {radius.shape}")
+            raise ConfigError(f"radius must have shape (2,) or (horizon, 2) = ({horizon}, 2); got {radius.shape}")
         self.radius = radius.reshape(-1, 2)
         if np.any(np.isnan(self.radius)) or np.any(self.radius < 0):
-            raise ValueError(f"radius must be >= 0 (inf allowed); got {self.radius}")
+            raise ConfigError(f"radius must be >= 0 (inf allowed); got {self.radius}")
         self.horizon = self.radius.shape[0]
         self.filter = safety_filter
         self.dt = check_positive(dt, "dt")

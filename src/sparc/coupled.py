@@ -37,8 +37,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from sparc._validation import check_positive, check_positive_int
-from sparc.errors import ConfigError, ShapeError
+from sparc._validation import check_choice, check_positive, check_positive_int
+from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
 __all__ = ["INTERACTION_FEATURES", "constant_velocity", "kalman_cv", "ego_rotation", "interaction_features",
            "nearest_distance", "CoupledConfig", "CoupledPredictor", "JointWindowPredictor", "FitReport", "fit_coupled",
@@ -237,9 +237,9 @@ class CoupledPredictor(nn.Module):
         """Use ``fallback`` (the vehicle-free model) at horizon ``j`` beyond ``d_star[j]`` m: ``d_star: (k,)`` or scalar."""
         d_star = np.broadcast_to(np.asarray(d_star, dtype=float), (self.horizon,)).copy()
         if not np.all(d_star >= 0):
-            raise ValueError(f"d_star must be distances >= 0 (inf allowed), one per horizon; got {d_star}")
+            raise ConfigError(f"d_star must be distances >= 0 (inf allowed), one per horizon; got {d_star}")
         if not isinstance(fallback, CoupledPredictor) or fallback.horizon != self.horizon:
-            raise ValueError(f"fallback must be a CoupledPredictor of horizon {self.horizon}; got {fallback!r}")
+            raise ConfigError(f"fallback must be a CoupledPredictor of horizon {self.horizon}; got {fallback!r}")
         self.gate, self.fallback = d_star, fallback
         return self
 
@@ -284,7 +284,7 @@ class JointWindowPredictor:
 
     def __init__(self, model: CoupledPredictor, agents: int):
         if not isinstance(model, CoupledPredictor):
-            raise TypeError(f"model must be a sparc.coupled.CoupledPredictor; got {type(model).__name__}")
+            raise ConfigTypeError(f"model must be a sparc.coupled.CoupledPredictor; got {type(model).__name__}")
         self.model, self.agents = model, check_positive_int(agents, "agents")
         self.history, self.horizon = model.history, model.horizon
 
@@ -313,13 +313,12 @@ def choose_gates(sse, counts, gates, *, rule: str = "pooled") -> dict:
     vehicle-free model's on every held-out set (``0`` always is).
     Returns ``{"d_star": [k], "held_out_mse": {gate: [k]}, "admissible": {gate: [k]}}``.
     """
-    if rule not in GATE_RULES:
-        raise ValueError(f"unknown gate rule {rule!r}; choose one of {', '.join(map(repr, GATE_RULES))}")
+    check_choice(rule, "gate rule", GATE_RULES)
     sse, counts, gates = np.asarray(sse, float), np.asarray(counts, float), [float(g) for g in gates]
     if sse.ndim != 3 or sse.shape[:2] != (len(counts), len(gates)):
         raise ShapeError(f"sse must have shape (T, G, k) = ({len(counts)}, {len(gates)}, k); got {sse.shape}")
     if 0.0 not in gates:
-        raise ValueError(f"gates must include 0 (the vehicle-free model); got {gates}")
+        raise ConfigError(f"gates must include 0 (the vehicle-free model); got {gates}")
     zero = gates.index(0.0)
     mse_t = sse / counts[:, None, None]
     admissible = np.all(mse_t <= mse_t[:, zero:zero + 1] * (1 + 1e-12), axis=0)  # (G, k)

@@ -17,7 +17,7 @@ from sparc._compiled import kernel
 from sparc._io import read_checked, write_checked
 from sparc._validation import check_positive, check_positive_int
 from sparc.control import ReferenceController
-from sparc.errors import FileFormatError
+from sparc.errors import ConfigError, FileFormatError
 from sparc.scenarios import Scenario
 from sparc.simulation import Trajectories, simulate
 
@@ -55,7 +55,7 @@ class TrajectoryDataset:
         ``(Y_{t+j} - Y_t) / (j dt)``: ``(K, T - k + 1, N, k, 2)``."""
         horizon = check_positive_int(horizon, "horizon")
         if horizon > self.steps:
-            raise ValueError(f"horizon must be <= the trajectories' {self.steps} steps; got {horizon}")
+            raise ConfigError(f"horizon must be <= the trajectories' {self.steps} steps; got {horizon}")
         history = check_positive_int(history, "history")
         z, y = self.trajectories.joint_states(), self.trajectories.agent_position
         starts = self.steps - horizon + 1
@@ -68,7 +68,7 @@ class TrajectoryDataset:
         """Disjoint random subsets of whole trajectories, e.g. ``{"train": 900, "cal": 100}``."""
         total = sum(sizes.values())
         if any(check_positive_int(n, f"split size {k!r}") <= 0 for k, n in sizes.items()) or total > len(self):
-            raise ValueError(f"split sizes {sizes} need {total} trajectories; the dataset has {len(self)}")
+            raise ConfigError(f"split sizes {sizes} need {total} trajectories; the dataset has {len(self)}")
         order = np.random.default_rng(seed).permutation(len(self))
         out, start = {}, 0
         for name, n in sizes.items():

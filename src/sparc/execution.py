@@ -11,6 +11,9 @@ import multiprocessing
 import os
 from concurrent.futures import Executor, ProcessPoolExecutor
 
+from sparc._validation import check_positive_int
+from sparc.errors import ConfigError
+
 __all__ = ["local_executor", "default_workers", "set_threads", "dask_executor"]
 
 
@@ -26,8 +29,6 @@ def set_threads(threads: int | None, option: str = "--threads") -> None:
     """Set the PyTorch threads of this process (``None``: keep PyTorch's default)."""
     if threads is None:
         return
-    from sparc._validation import check_positive_int
-
     threads = check_positive_int(threads, option)
     import torch
 
@@ -44,8 +45,7 @@ def local_executor(workers: int | None = None, *, threads_per_worker: int = 1) -
     """A pool of ``workers`` local processes (started with ``spawn``), or None for ``workers == 1``
     (run in this process). Each worker uses ``threads_per_worker`` PyTorch threads."""
     workers = default_workers() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1; got {workers!r}")
+    check_positive_int(workers, "workers")
     if workers == 1:
         return None
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
@@ -92,22 +92,20 @@ def dask_executor(scheduler: str | None = None, cluster: str | None = None, *, w
     optional extra ``sparc[distributed]``.
     """
     if scheduler is not None and cluster is not None:
-        raise ValueError(f"give a scheduler address or a cluster, not both; got scheduler={scheduler!r}, "
+        raise ConfigError(f"give a scheduler address or a cluster, not both; got scheduler={scheduler!r}, "
                          f"cluster={cluster!r}")
     if cluster not in (None, "local"):
-        raise ValueError(f"unknown cluster {cluster!r}; choose 'local' (a LocalCluster), or pass the address of "
+        raise ConfigError(f"unknown cluster {cluster!r}; choose 'local' (a LocalCluster), or pass the address of "
                          "a running scheduler as scheduler=")
-    if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
-        raise ValueError(f"retries must be an integer >= 0; got {retries!r}")
+    check_positive_int(retries, "retries", minimum=0)
     distributed = _distributed()
     if scheduler is not None:
         if workers is not None:
-            raise ValueError(f"workers applies to a LocalCluster; got workers={workers!r} with scheduler "
+            raise ConfigError(f"workers applies to a LocalCluster; got workers={workers!r} with scheduler "
                              f"{scheduler!r}, whose workers are the `dask worker` processes started for it")
         return _DaskExecutor(distributed.Client(scheduler), None, retries)
     workers = default_workers() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an integer >= 1; got {workers!r}")
+    check_positive_int(workers, "workers")
     local = distributed.LocalCluster(n_workers=workers, threads_per_worker=threads_per_worker, processes=True)
     try:
         return _DaskExecutor(distributed.Client(local), local, retries)

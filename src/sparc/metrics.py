@@ -10,7 +10,7 @@ import numpy as np
 from scipy.stats import binomtest
 
 from sparc._compiled import kernel
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ShapeError
 
 if TYPE_CHECKING:
     from sparc.control import Action
@@ -166,7 +166,7 @@ def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
     [0.0, 0.3085]
     """
     if n <= 0 or not 0 <= k <= n:
-        raise ValueError(f"need 0 <= k <= n and n > 0; got k={k}, n={n}")
+        raise ConfigError(f"need 0 <= k <= n and n > 0; got k={k}, n={n}")
     ci = binomtest(int(k), int(n)).proportion_ci(confidence_level=level, method="exact")
     return float(ci.low), float(ci.high)
 
@@ -270,7 +270,7 @@ def event_coverage(summary: EpisodeSummary, event: str, agents: int) -> tuple[fl
         has, total = s.horizon_steps > 0, s.horizon_steps
         covered = s.horizon_covered if event == "horizon_episode" else s.horizon_agent_covered / agents
     else:
-        raise ValueError(f"unknown event {event!r}; choose one of {', '.join(map(repr, EVENTS))}")
+        raise ConfigError(f"unknown event {event!r}; choose one of {', '.join(map(repr, EVENTS))}")
     n = int(has.sum())
     if n == 0:
         return None

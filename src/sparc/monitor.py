@@ -39,7 +39,7 @@ import numpy as np
 
 from sparc._validation import as_array, check_alpha, check_choice
 from sparc.control import Action, Controller
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
 __all__ = ["BETTINGS", "EPISODE_STATISTICS", "ConformalTestMartingale", "OpenLoopMonitor", "episode_scores",
            "first_alarm"]
@@ -72,7 +72,7 @@ class ConformalTestMartingale:
     def __init__(self, reference, *, delta: float = 0.01, betting: str = "power", seed: int | None = None):
         reference = as_array(reference, "reference", ndim=1)
         if len(reference) == 0:
-            raise ValueError("reference must hold at least one calibration score; got an empty array")
+            raise ConfigError("reference must hold at least one calibration score; got an empty array")
         self.delta = check_alpha(delta, "delta")
         self.betting = check_choice(betting, "betting", BETTINGS)
         self._sorted = sorted(float(s) for s in reference)
@@ -102,7 +102,7 @@ class ConformalTestMartingale:
         """Smoothed conformal p-value of ``score`` against every score so far (itself included), then kept."""
         score = float(score)
         if not np.isfinite(score):
-            raise ValueError(f"score must be finite; got {score!r}")
+            raise ConfigError(f"score must be finite; got {score!r}")
         lo = bisect.bisect_left(self._sorted, score)
         hi = bisect.bisect_right(self._sorted, score)
         greater, equal = len(self._sorted) - hi, hi - lo + 1
@@ -168,14 +168,14 @@ def episode_scores(residuals, lengths, scales, statistic: str = "mean", *, seed:
         raise ShapeError(f"residuals must have shape (K, W, N, k, 2); got {res.shape}")
     lengths = as_array(lengths, "lengths", shape=(episodes,))
     if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
-        raise ValueError(f"lengths must be whole numbers of steps >= 1, one per episode; got {lengths.tolist()}")
+        raise ConfigError(f"lengths must be whole numbers of steps >= 1, one per episode; got {lengths.tolist()}")
     scales = as_array(scales, "scales", shape=(horizon, 2))
     statistic = check_choice(statistic, "statistic", EPISODE_STATISTICS)
     per = (np.abs(res) / scales).max(axis=(3, 4))  # (K, W, N)
     live = np.minimum(lengths, windows).astype(int)
     if statistic == "drawn":
         if seed is None:
-            raise TypeError("episode_scores(statistic='drawn') needs seed= for its (step, agent) draws; got None")
+            raise ConfigTypeError("episode_scores(statistic='drawn') needs seed= for its (step, agent) draws; got None")
         rng = np.random.default_rng(seed)
         step, agent = rng.integers(live), rng.integers(agents, size=episodes)
         return per[np.arange(episodes), step, agent]
@@ -195,7 +195,7 @@ class OpenLoopMonitor(Controller):
 
     def __init__(self, inner: Controller):
         if not isinstance(inner, Controller):
-            raise TypeError(f"inner must be a sparc.control.Controller; got {type(inner).__name__}")
+            raise ConfigTypeError(f"inner must be a sparc.control.Controller; got {type(inner).__name__}")
         self.inner = inner
         self.name = f"{inner.name}_open_loop"
         self.score, self.alpha, self.history = inner.score, inner.alpha, inner.history

@@ -47,7 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from sparc._validation import check_positive, check_positive_int
-from sparc.errors import ConfigError, FileFormatError
+from sparc.errors import ConfigError, FileFormatError, ShapeError
 from sparc.prediction import history_windows, joint_state
 
 __all__ = ["CITR_FPS", "DUT_FPS", "ETHUCY_FPS", "FORMAT_FPS", "FPS_TOLERANCE", "ETHUCY_SCENES", "CITR_PED_HEADER",
@@ -210,7 +210,7 @@ class RecordedData:
         names = set(names)
         unknown = names - {c.name for c in self.clips}
         if unknown:
-            raise ValueError(f"unknown clips {sorted(unknown)}; this data holds {[c.name for c in self.clips]}")
+            raise ConfigError(f"unknown clips {sorted(unknown)}; this data holds {[c.name for c in self.clips]}")
         return RecordedData(self.format, self.dt, tuple(c for c in self.clips if c.name in names))
 
     def samples(self, history: int, horizon: int = 1) -> Samples:
@@ -245,7 +245,7 @@ class RecordedData:
             warnings.warn(f"{short} of {len(tracks)} tracks have fewer than history + horizon = {need} states at "
                           f"dt={self.dt:g} s and give no samples", stacklevel=2)
         if not windows:
-            raise ValueError(f"no track has history + horizon = {need} states at dt={self.dt:g} s; "
+            raise ConfigError(f"no track has history + horizon = {need} states at dt={self.dt:g} s; "
                              f"got {len(tracks)} tracks of at most {max(map(len, tracks), default=0)} states")
         vehicles = np.concatenate(vehicles)
         return Samples(np.concatenate(windows), np.concatenate(targets), np.concatenate(index),
@@ -273,9 +273,9 @@ def resample(t, values, *, dt: float, t0: float, max_gap: float) -> list[tuple[n
     t = np.asarray(t, dtype=float)
     values = np.asarray(values, dtype=float)
     if values.ndim != 2 or values.shape[0] != t.shape[0] or t.ndim != 1:
-        raise ValueError(f"values must have shape (n, d) with n = len(t) = {t.shape[0]}; got {values.shape}")
+        raise ShapeError(f"values must have shape (n, d) with n = len(t) = {t.shape[0]}; got {values.shape}")
     if np.any(np.diff(t) <= 0):
-        raise ValueError("times t must be strictly increasing")
+        raise ConfigError("times t must be strictly increasing")
     pieces = []
     for seg in np.split(np.arange(len(t)), _cuts(t, max_gap)):
         ta, tb = t[seg[0]], t[seg[-1]]
@@ -387,7 +387,7 @@ def read_citr_csv(path, kind: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     for pedestrians, ``(x, y, psi, vel)`` for the vehicle.
     """
     if kind not in ("ped", "veh"):
-        raise ValueError(f"unknown kind {kind!r}; choose one of 'ped', 'veh'")
+        raise ConfigError(f"unknown kind {kind!r}; choose one of 'ped', 'veh'")
     fields = CITR_PED_HEADER if kind == "ped" else CITR_VEH_HEADER
     rows, lines = _rows(path, ",", fields, header=True, integer=("id", "frame"), label=kind)
     return _by_track(path, rows[:, 0], rows[:, 1], rows[:, 3:], lines)
@@ -527,7 +527,7 @@ def load_ethucy_scene(root, scene: str, *, dt: float = 0.4, fps: float = ETHUCY_
     """The leave-one-scene-out split of ``scene``: ``{"train", "cal", "test"}`` from
     ``root/<scene>/{train,val,test}/*.txt`` (``val`` is used for calibration)."""
     if scene not in ETHUCY_SCENES:
-        raise ValueError(f"unknown ETH/UCY scene {scene!r}; choose one of {', '.join(map(repr, ETHUCY_SCENES))}")
+        raise ConfigError(f"unknown ETH/UCY scene {scene!r}; choose one of {', '.join(map(repr, ETHUCY_SCENES))}")
     base = Path(root) / scene
     out = {}
     for part, folder in _ETHUCY_FOLDERS.items():
@@ -548,7 +548,7 @@ def load_recorded(root, format: str, *, dt: float, max_gap: float, fps: float | 
     :func:`load_ethucy_scene`.
     """
     if format not in FORMAT_FPS:
-        raise ValueError(f"unknown format {format!r}; choose one of {', '.join(map(repr, FORMAT_FPS))}")
+        raise ConfigError(f"unknown format {format!r}; choose one of {', '.join(map(repr, FORMAT_FPS))}")
     fps = FORMAT_FPS[format] if fps is None else fps
     if format != "ethucy":
         return load_citr(root, dt=dt, fps=fps, max_gap=max_gap, format=format)
@@ -577,7 +577,7 @@ def split_by_clip(data: RecordedData, fractions: dict[str, float], *, seed: int 
     values = [check_positive(fractions[n], f"fraction {n!r}") for n in names]
     total = Fraction(sum(Fraction(repr(v)) for v in values))
     if total != 1:
-        raise ValueError(f"fractions must sum to 1; got {dict(fractions)} (sum {float(total):g})")
+        raise ConfigError(f"fractions must sum to 1; got {dict(fractions)} (sum {float(total):g})")
     rng = np.random.default_rng(seed)
     order = []
     for group in sorted({c.group for c in data.clips}):
@@ -593,6 +593,6 @@ def split_by_clip(data: RecordedData, fractions: dict[str, float], *, seed: int 
         count[n] += 1
     empty = [n for n in names if not chosen[n]]
     if empty:
-        raise ValueError(f"splits {empty} would receive no clip: {len(data.clips)} clips are too few for fractions "
+        raise ConfigError(f"splits {empty} would receive no clip: {len(data.clips)} clips are too few for fractions "
                          f"{dict(fractions)}; each split needs about fraction * clips >= 1")
     return {n: data.select(chosen[n]) for n in names}

@@ -26,7 +26,7 @@ import numpy as np
 
 from sparc.control import Action, Controller, Observation
 from sparc._validation import check_positive_int
-from sparc.errors import IncorrectOrderError, ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, ShapeError
 from sparc.prediction import HistoryBuffer, joint_state
 from sparc.systems import ControlAffineSystem
 
@@ -60,9 +60,9 @@ class Runtime:
 
     def __init__(self, system: ControlAffineSystem, controller: Controller):
         if not isinstance(system, ControlAffineSystem):
-            raise TypeError(f"system must be a sparc.systems.ControlAffineSystem; got {type(system).__name__}")
+            raise ConfigTypeError(f"system must be a sparc.systems.ControlAffineSystem; got {type(system).__name__}")
         if not isinstance(controller, Controller):
-            raise TypeError(f"controller must be a sparc.control.Controller; got {type(controller).__name__}")
+            raise ConfigTypeError(f"controller must be a sparc.control.Controller; got {type(controller).__name__}")
         self.system, self.controller = system, controller
         self._buffer: HistoryBuffer | None = None
         self._pending: tuple[Observation, Action, np.ndarray | None] | None = None
@@ -113,12 +113,12 @@ class Runtime:
 
     def _check_rows(self, rows, batch: int) -> np.ndarray:
         if not self.controller.rows_independent:
-            raise ValueError(f"controller {self.controller.name!r} is not rows_independent; it must act for every "
+            raise ConfigError(f"controller {self.controller.name!r} is not rows_independent; it must act for every "
                              "episode of the batch (rows=None)")
         rows = np.asarray(rows)
         if (rows.ndim != 1 or rows.dtype.kind not in "iu" or (rows.size and (rows[0] < 0 or rows[-1] >= batch))
                 or np.any(np.diff(rows) <= 0)):
-            raise ValueError(f"rows must be increasing episode indices in [0, {batch}); got {rows!r}")
+            raise ConfigError(f"rows must be increasing episode indices in [0, {batch}); got {rows!r}")
         return rows
 
     def observe_batch(self, y_next: np.ndarray) -> None:
@@ -160,6 +160,6 @@ class Runtime:
                              f"got {y_next.shape}")
         if not np.all(np.isfinite(y_next)):
             bad = np.flatnonzero(~np.isfinite(y_next).all(axis=-1)) if y_next.ndim == 2 else []
-            raise ValueError(f"y_next must be finite (the agents' observed positions); got non-finite positions for "
+            raise ConfigError(f"y_next must be finite (the agents' observed positions); got non-finite positions for "
                              f"agents {list(map(int, bad))}")
         self.observe_batch(y_next[None])

@@ -21,9 +21,9 @@ import numpy as np
 
 from sparc._compiled import kernel
 from sparc._numerics import clip, norm2d
-from sparc._validation import check_bounds, check_choice, check_positive
+from sparc._validation import check_bounds, check_choice, check_positive, check_positive_int
 from sparc.conformal import BoxRegion, box_distance
-from sparc.errors import ConfigError, ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["BarrierValue", "region_barrier", "QPSolution", "verified", "solve_cbf_qp", "solve_qp_daqp", "SafetyFilter",
@@ -70,7 +70,7 @@ def _probe_barrier(barrier, system: ControlAffineSystem, batch: int = 3) -> None
     x = np.zeros((batch, system.state_dim))
     value = barrier(x, BoxRegion(np.zeros((batch, 1, 2)), np.ones(2)))
     if not isinstance(value, tuple) or len(value) != 2:
-        raise TypeError(f"barrier(x, region) must return (h, grad); got {type(value).__name__}")
+        raise ConfigTypeError(f"barrier(x, region) must return (h, grad); got {type(value).__name__}")
     h, grad = (np.asarray(v) for v in value)
     if h.ndim != 2 or h.shape[0] != batch or grad.shape != (batch, h.shape[1], system.state_dim):
         raise ShapeError(f"barrier(x, region) must give h: (batch, K) and grad: (batch, K, n) = ({batch}, K, "
@@ -365,7 +365,7 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
         else:
             _scalar_input(*rows, u, feasible, active, multiplier)
         return QPSolution(u=u[:, None], feasible=feasible, active=active, multiplier=multiplier)
-    raise ValueError(f"the exact solver handles one constraint or one input; got K={k} constraints and "
+    raise ConfigError(f"the exact solver handles one constraint or one input; got K={k} constraints and "
                      f"m={m} inputs (use the 'daqp' backend)")
 
 
@@ -499,7 +499,7 @@ class SafetyFilter:
         _check_filtered_system(self.system)
         if self.barrier is not None:
             if self.relative_degree != 1:
-                raise ValueError("a user barrier needs relative_degree=1 (the second-order constraint needs the "
+                raise ConfigError("a user barrier needs relative_degree=1 (the second-order constraint needs the "
                                  f"distance's Hessian); got relative_degree={self.relative_degree}")
             _probe_barrier(self.barrier, self.system)
 
@@ -760,7 +760,7 @@ def closest_allowed(u, lower, upper, lo, hi):
         raise ShapeError(f"closest_allowed: u must be (batch,) and lo, hi both (batch, K); got u {u.shape}, lo "
                          f"{lo.shape} and hi {hi.shape}")
     if np.isnan(lo).any() or np.isnan(hi).any():
-        raise ValueError("closest_allowed: the intervals must not be NaN; got "
+        raise ConfigError("closest_allowed: the intervals must not be NaN; got "
                          f"{int(np.isnan(lo).sum() + np.isnan(hi).sum())} NaN ends")
     out, feasible = np.empty(u.shape), np.empty(u.shape, bool)
     _closest_rows(u, float(lower), float(upper), lo, hi, out, feasible)
@@ -922,11 +922,10 @@ class PathFilter:
         check_positive(self.d_safe, "d_safe", allow_zero=True)
         _check_filtered_system(self.system)
         if self.system.input_dim != 1:
-            raise ValueError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
-                             f"input_dim={self.system.input_dim}")
+            raise ConfigError(f"PathFilter needs a scalar input; {type(self.system).__name__} has "
+                              f"input_dim={self.system.input_dim}")
         _check_speed_input(self.system)
-        if isinstance(self.bisections, bool) or not isinstance(self.bisections, int) or self.bisections < 0:
-            raise ValueError(f"bisections must be an int >= 0; got {self.bisections!r}")
+        check_positive_int(self.bisections, "bisections", minimum=0)
 
     def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time) -> FilterResult:
         """Filter ``u_ref: (batch, 1)`` at ``x: (batch, n)`` against ``region`` (K boxes) holding
@@ -936,7 +935,7 @@ class PathFilter:
         lead_time = np.asarray(lead_time, dtype=float)
         centre = region.centre
         if lead_time.shape != (centre.shape[1],) or not np.all(lead_time > 0):
-            raise ValueError(f"lead_time must be {centre.shape[1]} positive times (one per box); got {lead_time!r}")
+            raise ConfigError(f"lead_time must be {centre.shape[1]} positive times (one per box); got {lead_time!r}")
         lower, upper = float(self.system.u_min[0]), float(self.system.u_max[0])
         half = np.broadcast_to(region.half_width, centre.shape)
         fault = ~(np.isfinite(x).all(axis=1) & np.isfinite(u_ref[:, 0]))  # the kernel adds non-finite centres

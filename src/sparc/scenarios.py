@@ -16,7 +16,7 @@ import numpy as np
 from sparc._compiled import kernel
 from sparc._io import describe, jsonable, parameters
 from sparc.agents import AgentModel
-from sparc.errors import ShapeError
+from sparc.errors import ConfigTypeError, ShapeError
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["InitialState", "Scenario", "segment_distance"]
@@ -46,7 +46,7 @@ class Scenario(ABC):
 
     def __new__(cls, *args, **kwargs):
         if not is_dataclass(cls):
-            raise TypeError(f"{cls.__qualname__} must be a dataclass (decorate it with @dataclass(frozen=True, "
+            raise ConfigTypeError(f"{cls.__qualname__} must be a dataclass (decorate it with @dataclass(frozen=True, "
                             "kw_only=True)): a Scenario's fields are the configuration stored with its results; "
                             "got a plain class")
         return super().__new__(cls)

@@ -16,7 +16,7 @@ import numpy as np
 
 from sparc._validation import check_positive, check_positive_int
 from sparc.control import Controller
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ShapeError
 from sparc.metrics import EpisodeSummary, EpisodeTally
 from sparc.prediction import joint_state
 from sparc.runtime import Runtime
@@ -292,7 +292,7 @@ def simulate(scenario: Scenario, controller: Controller, *, episodes: int, seed:
     shard_size = check_positive_int(shard_size, "shard_size")
     record = check_positive_int(record, "record", minimum=0)
     if record > episodes:
-        raise ValueError(f"record must be <= episodes={episodes}; got {record}")
+        raise ConfigError(f"record must be <= episodes={episodes}; got {record}")
     start = time.perf_counter()
     tasks, left = [], record
     for seq, size in shard_seeds(seed, episodes, shard_size):

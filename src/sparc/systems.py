@@ -11,7 +11,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 
 from sparc._validation import as_array, check_positive_int
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
 __all__ = ["ControlAffineSystem", "FunctionalSystem"]
 
@@ -128,12 +128,12 @@ class FunctionalSystem(ControlAffineSystem):
         self.u_min = as_array(u_min, "u_min", ndim=1)
         self.u_max = as_array(u_max, "u_max", shape=self.u_min.shape)
         if not np.all(self.u_min < self.u_max):
-            raise ValueError(f"u_min must be < u_max in every input; got u_min={self.u_min}, u_max={self.u_max}")
+            raise ConfigError(f"u_min must be < u_max in every input; got u_min={self.u_min}, u_max={self.u_max}")
         callables = {"f": f, "g": g, "position": position, "position_jacobian": position_jacobian,
                      "fallback_control": fallback_control}
         for name, fn in callables.items():
             if fn is not None and not callable(fn):
-                raise TypeError(f"{name} must be callable; got {type(fn).__name__}")
+                raise ConfigTypeError(f"{name} must be callable; got {type(fn).__name__}")
         self._f, self._g, self._position = f, g, position
         self._jacobian, self._fallback = position_jacobian, fallback_control
         self.autodiff = position_jacobian is None
@@ -154,7 +154,7 @@ class FunctionalSystem(ControlAffineSystem):
                 continue
             out = fn(x0)
             if self.autodiff and not isinstance(out, torch.Tensor):
-                raise TypeError(f"{name}(x) must return a torch.Tensor when position_jacobian is not given "
+                raise ConfigTypeError(f"{name}(x) must return a torch.Tensor when position_jacobian is not given "
                                 f"(the callables are differentiated with torch); got {type(out).__name__}")
             symbol, shape = shapes[name]
             if tuple(np.shape(out)) != shape:
@@ -163,7 +163,7 @@ class FunctionalSystem(ControlAffineSystem):
             try:
                 self.position_jacobian(np.zeros((b, n)))
             except Exception as exc:
-                raise TypeError("position must be differentiable by torch.func (torch operations, out of place) "
+                raise ConfigTypeError("position must be differentiable by torch.func (torch operations, out of place) "
                                 f"when position_jacobian is not given; differentiating it failed: {exc}") from exc
 
     def _call(self, fn, x: np.ndarray) -> np.ndarray:
@@ -206,7 +206,7 @@ class FunctionalSystem(ControlAffineSystem):
         jg = np.einsum("bpn,bnm->bpm", jac, g)
         scale = max(1.0, float(np.abs(jac).max(initial=0.0) * np.abs(g).max(initial=0.0)))
         if np.abs(jg).max(initial=0.0) > 1e-9 * scale:
-            raise ValueError("position_acceleration needs a position of relative degree two (dp/dx @ g(x) = 0); "
+            raise ConfigError("position_acceleration needs a position of relative degree two (dp/dx @ g(x) = 0); "
                              f"got max |dp/dx @ g(x)| = {np.abs(jg).max():.3g}")
         p1, f1 = self._single(self._position), self._single(self._f)
         dw = vmap(jacrev(lambda xi: jacrev(p1)(xi) @ f1(xi)))(torch.as_tensor(x, dtype=torch.float64))

@@ -20,6 +20,7 @@ import numpy as np
 
 from sparc._validation import as_array
 from sparc.control import Controller
+from sparc.errors import ConfigTypeError
 from sparc.runtime import Runtime
 from sparc.systems import ControlAffineSystem
 
@@ -46,11 +47,11 @@ class SafetyFilterWrapper(gym.Wrapper):
                  system: ControlAffineSystem | None = None):
         super().__init__(env)
         if not callable(state):
-            raise TypeError(f"state must be a callable (env, observation) -> (x, y); got {type(state).__name__}")
+            raise ConfigTypeError(f"state must be a callable (env, observation) -> (x, y); got {type(state).__name__}")
         if system is None:
             system = getattr(env.unwrapped, "system", None)
             if system is None:
-                raise TypeError(f"give system=: {type(env.unwrapped).__name__} has no attribute 'system'")
+                raise ConfigTypeError(f"give system=: {type(env.unwrapped).__name__} has no attribute 'system'")
         self.runtime = Runtime(system, controller)
         self.state = state
         self._obs = None

@@ -691,7 +691,7 @@ def motion_limits(S, vehicle_force_norm, *, config: SocialForceConfig | None = N
     c = config or SocialForceConfig()
     s = as_array(S, "S", finite=False)
     if np.isnan(s).any():
-        raise ValueError(f"S must not be NaN; got {int(np.isnan(s).sum())} NaN entries")
+        raise ConfigError(f"S must not be NaN; got {int(np.isnan(s).sum())} NaN entries")
     return _motion_limits(s, as_array(vehicle_force_norm, "vehicle_force_norm"), _parameters(c))
 
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ShapeError
 from sparc.systems import ControlAffineSystem
 
 __all__ = ['RoadVehicle1D', 'DoubleIntegrator2D']
@@ -27,7 +27,7 @@ class RoadVehicle1D(ControlAffineSystem):
 
     def __post_init__(self):
         if not self.speed_min < self.speed_max:
-            raise ValueError(
+            raise ConfigError(
                 f"speed_min must be < speed_max; got speed_min={self.speed_min}, speed_max={self.speed_max}")
 
     @property
@@ -91,7 +91,7 @@ class DoubleIntegrator2D(ControlAffineSystem):
     def __post_init__(self):
         for name in ("accel", "brake", "lateral", "brake_time"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"DoubleIntegrator2D.{name} must be > 0; got {getattr(self, name)!r}")
+                raise ConfigError(f"DoubleIntegrator2D.{name} must be > 0; got {getattr(self, name)!r}")
 
     @property
     def u_min(self) -> np.ndarray:
