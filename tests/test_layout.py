@@ -92,3 +92,20 @@ def test_errors_come_from_the_public_module():
     bad = [p.name for p in files if p.name != Path(__file__).name and re.search(
         r"from sparc\._validation import[^\n]*(Error)", p.read_text())]
     assert not bad
+
+
+def test_the_front_door_offers_the_pipeline_and_loads_no_pytorch_until_used():
+    """``import sparc`` names every entry a user needs (fit, FitConfig, FittedSPARC, Runtime,
+    ClosedLoopConfig, SafetyFilterWrapper, ...), each the object of its module; importing the
+    package alone loads no PyTorch."""
+    import sparc
+
+    for name in ("fit", "FitConfig", "FittedSPARC", "Runtime", "ClosedLoopConfig", "SafetyFilterWrapper",
+                 "SafetyFilter", "PathFilter", "TrainConfig", "SPARCError"):
+        assert name in sparc.__all__, name
+    for name in sparc.__all__:
+        obj = getattr(sparc, name)
+        assert name == "__version__" or obj.__module__.startswith("sparc."), name
+    code = "import sys, sparc; print('torch' in sys.modules, 'matplotlib' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False False"

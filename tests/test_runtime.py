@@ -5,7 +5,7 @@ import pytest
 
 from oracle import OraclePredictor
 from sparc.control import Action, Controller, ReferenceController, SPARCController
-from sparc.errors import IncorrectOrderError, ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, ShapeError
 from sparc.models import RoadVehicle1D
 from sparc.runtime import Runtime
 from sparc.safety import SafetyFilter
@@ -112,3 +112,25 @@ def test_act_refuses_another_number_of_agents_than_the_first_step():
     with pytest.raises(ShapeError, match=re.escape("y must have shape (batch, N, 2) = (1, 1, 2): the 1 agents of this "
                                                    "episode's first step, in the same order; got (1, 2, 2)")):
         runtime.act([0.1], [[10.0, 1.1], [3.0, 3.0]], [5.0])
+
+
+def test_a_runtime_from_a_fit_and_a_filter_in_one_call():
+    """``Runtime.from_fit``: the fit's controller (its dt from the fit) on the filter's own system,
+    through the front door; a filter without a system is refused by name."""
+    import sparc
+    from sparc.models import CrosswalkScenario
+
+    scenario = CrosswalkScenario()
+    fitted = sparc.fit(scenario, sparc.FitConfig(train_trajectories=20, val_trajectories=5, cal_trajectories=20,
+                                                 train=sparc.TrainConfig(epochs=1)))
+    safety_filter = sparc.SafetyFilter(system=scenario.system, d_safe=scenario.d_safe)
+    runtime = sparc.Runtime.from_fit(fitted, "joint", 0.1, safety_filter)
+    assert runtime.system is safety_filter.system and runtime.controller.dt == fitted.dt == scenario.dt
+    assert runtime.controller.score == "joint" and runtime.controller.alpha == 0.1
+    runtime.reset()
+    u, step = runtime.act(x=[30.0], y=[[42.0, 10.0]], u_ref=[15.0])
+    assert step.feasible and u[0] < 15.0
+    with pytest.raises(ConfigTypeError, match="safety_filter must be a filter with a system .*; got str"):
+        sparc.Runtime.from_fit(fitted, "joint", 0.1, "cbf")
+    with pytest.raises(ConfigError, match="refit SPARC for the new control period"):
+        sparc.Runtime.from_fit(fitted, "joint", 0.1, safety_filter, dt=0.2)

@@ -1,8 +1,12 @@
 """SPARC: prediction-based safe control among coupled uncontrollable agents.
 
 The core library, imported lazily (``import sparc`` loads neither PyTorch nor matplotlib). The
-paper's concrete systems, agents and scenarios are in :mod:`sparc.models`, the studies that
-reproduce and extend it in :mod:`sparc.studies`::
+front door: :func:`fit` (collect, train, calibrate; :class:`FitConfig`) gives a
+:class:`FittedSPARC`, whose controller a :class:`Runtime` runs a step at a time
+(:meth:`Runtime.from_fit`), behind a :class:`SafetyFilter` or :class:`PathFilter`; closed-loop
+calibration takes a :class:`ClosedLoopConfig`; :class:`SafetyFilterWrapper` puts a Gymnasium
+env's policy behind SPARC. The paper's concrete systems, agents and scenarios are in
+:mod:`sparc.models`, the studies that reproduce and extend it in :mod:`sparc.studies`::
 
     >>> import sparc
     >>> from sparc.models import CrosswalkScenario
@@ -25,6 +29,9 @@ _EXPORTS = {
     "SafetyFilter": "safety", "PathFilter": "safety",
     "Controller": "control", "ReferenceController": "control", "SPARCController": "control",
     "simulate": "simulation", "summarise": "metrics",
+    "fit": "pipeline", "FitConfig": "pipeline", "FittedSPARC": "pipeline",
+    "ClosedLoopConfig": "closed_loop", "Runtime": "runtime", "SafetyFilterWrapper": "wrappers",
+    "SPARCError": "errors",
     "check_system": "checks", "check_agent": "checks", "check_predictor": "checks",
 }
 

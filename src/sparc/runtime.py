@@ -24,8 +24,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sparc.control import Action, Controller, Observation
 from sparc._validation import check_positive_int
+from sparc.control import Action, Controller, Observation
 from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, ShapeError
 from sparc.prediction import HistoryBuffer, joint_state
 from sparc.systems import ControlAffineSystem
@@ -69,6 +69,17 @@ class Runtime:
         self._u_prev: np.ndarray | None = None
         self._agents: int | None = None
         self.t = 0
+
+    @classmethod
+    def from_fit(cls, fitted, score: str, alpha: float, safety_filter, **options) -> Runtime:
+        """The runtime of a fit's controller in one call: ``fitted.controller(score, alpha,
+        safety_filter, **options)`` (:meth:`sparc.pipeline.FittedSPARC.controller`; its ``dt`` from
+        the fit) on the filter's own system."""
+        system = getattr(safety_filter, "system", None)
+        if not isinstance(system, ControlAffineSystem):
+            raise ConfigTypeError(f"safety_filter must be a filter with a system (sparc.safety.SafetyFilter or "
+                                  f"PathFilter); got {type(safety_filter).__name__}")
+        return cls(system, fitted.controller(score, alpha, safety_filter, **options))
 
     def reset(self, batch: int = 1, u_prev=None) -> None:
         """Start ``batch`` episodes; ``u_prev: (batch, m)`` or ``(m,)`` for batch 1 (optional)."""
