@@ -214,3 +214,21 @@ def test_importing_sparc_does_not_import_gymnasium():
     code = ("import sys, sparc, sparc.studies.paper, sparc.checks, sparc.systems; "
             "assert 'gymnasium' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_wrapper_records_its_arguments_so_the_spec_makes_it_again():
+    """``gymnasium.make(env.spec)`` of a wrapped registered env makes the wrapped env again (the
+    wrapper records its constructor arguments as Gymnasium's own wrappers do), and it runs."""
+    gym.register("SparcCrosswalkSpec-v0", entry_point="sparc.models.envs:CrosswalkEnv")
+    try:
+        env = SafetyFilterWrapper(gym.make("SparcCrosswalkSpec-v0"), ReferenceController(),
+                                  state=CrosswalkEnv.sparc_state)
+        (spec,) = env.spec.additional_wrappers
+        assert spec.name == "SafetyFilterWrapper" and spec.entry_point == "sparc.wrappers:SafetyFilterWrapper"
+        assert set(spec.kwargs) == {"controller", "state", "system"} and spec.kwargs["state"] is CrosswalkEnv.sparc_state
+        again = gym.make(env.spec)
+        assert isinstance(again, SafetyFilterWrapper) and isinstance(again.controller, ReferenceController)
+        again.reset(seed=0)
+        assert again.step(again.action_space.sample())[4]["safety"]["u"].shape == (1,)
+    finally:
+        gym.registry.pop("SparcCrosswalkSpec-v0")

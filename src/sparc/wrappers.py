@@ -30,7 +30,7 @@ __all__ = ["SafetyFilterWrapper"]
 StateMap = Callable[[gym.Env, object], tuple[np.ndarray, np.ndarray]]
 
 
-class SafetyFilterWrapper(gym.Wrapper):
+class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Filter the policy's actions of ``env`` through ``controller`` (e.g. a SPARC controller).
 
     The policy's action is the reference ``u_ref: (m,)``; ``state(env, observation)`` gives the
@@ -41,11 +41,15 @@ class SafetyFilterWrapper(gym.Wrapper):
     ``info["safety"]`` holds ``u_ref``, the applied ``u``, and for filtering controllers the
     barrier margin ``h: (N,)``, ``active``, ``feasible`` (False: the fallback control was applied
     and the guarantee is void at that step), ``fault`` and the region's ``lower``, ``upper``.
+    Its constructor arguments are recorded as Gymnasium's own wrappers' are
+    (``gymnasium.utils.RecordConstructorArgs``), so ``gymnasium.make(env.spec)`` makes the wrapped
+    env again.
     """
 
     def __init__(self, env: gym.Env, controller: Controller, *, state: StateMap,
                  system: ControlAffineSystem | None = None):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self, controller=controller, state=state, system=system)
+        gym.Wrapper.__init__(self, env)
         if not callable(state):
             raise ConfigTypeError(f"state must be a callable (env, observation) -> (x, y); got {type(state).__name__}")
         if system is None:
