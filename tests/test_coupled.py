@@ -8,7 +8,6 @@ import torch
 from sparc.coupled import (
     CoupledConfig,
     CoupledPredictor,
-    choose_gates,
     constant_velocity,
     fit_coupled,
     interaction_features,
@@ -16,6 +15,7 @@ from sparc.coupled import (
     nearest_distance,
 )
 from sparc.errors import ConfigError, ShapeError
+from sparc.gating import choose_gates
 
 DT = 0.1
 

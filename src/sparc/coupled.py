@@ -18,7 +18,7 @@ mean velocities ``v_hat: (S, k, 2)`` over the next ``j = 1..k`` steps, ``v_j = (
   nearness ``w(d) = exp(-d / ell)``, and the fallback rule per horizon ``j``: where the nearest
   vehicle is farther than ``d_star_j`` (or none is present) the forecast ``v_hat_j`` is the separately trained
   vehicle-free model's, exactly (``d_star_j = 0``: the vehicle-free model at that horizon;
-  ``d_star_j`` chosen on held-out data by :func:`choose_gates`, e.g. held-out scenario types, and
+  ``d_star_j`` chosen on held-out data by :func:`sparc.gating.choose_gates`, e.g. held-out scenario types, and
   set by :meth:`CoupledPredictor.set_gate`). The last layers start at zero, so an untrained model
   *is* constant velocity. Trained by :func:`fit_coupled` (AdamW with weight decay, early stopping
   on held-out clips). ``vehicle=False`` leaves out the vehicle term: the vehicle-free model.
@@ -37,12 +37,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from sparc._validation import check_choice, check_positive, check_positive_int
+from sparc._validation import check_positive, check_positive_int
 from sparc.errors import ConfigError, ConfigTypeError, ShapeError
+from sparc.gating import choose_gates
 
 __all__ = ["INTERACTION_FEATURES", "constant_velocity", "kalman_cv", "ego_rotation", "interaction_features",
-           "nearest_distance", "CoupledConfig", "CoupledPredictor", "JointWindowPredictor", "FitReport", "fit_coupled",
-           "GATE_RULES", "choose_gates"]
+           "nearest_distance", "CoupledConfig", "CoupledPredictor", "JointWindowPredictor", "FitReport", "fit_coupled"]
 
 #: Names of the per-vehicle features ``f_m`` (fixed scalings, no fitted statistics).
 INTERACTION_FEATURES = ("distance/10m", "time_to_closest/tau_max", "closest_distance/10m", "w*direction_x",
@@ -261,15 +261,12 @@ class CoupledPredictor(nn.Module):
                          for g in sorted(self.config.gates)])
 
     def choose_gate(self, history, vehicles, targets, fallback: "CoupledPredictor") -> dict:
-        """Set ``d_star_j`` by :func:`choose_gates` on one held-out set (:meth:`gate_errors`) and
+        """Set ``d_star_j`` by :func:`sparc.gating.choose_gates` on one held-out set (:meth:`gate_errors`) and
         ``fallback`` beyond it. Returns the choice and every candidate's MSE."""
         sse = self.gate_errors(history, vehicles, targets, fallback)
         choice = choose_gates(sse[None], np.array([len(targets)]), sorted(self.config.gates))
         self.set_gate(choice["d_star"], fallback)
         return choice
-
-
-GATE_RULES = ("pooled", "every_set")
 
 
 class JointWindowPredictor:
@@ -300,38 +297,6 @@ class JointWindowPredictor:
 
     def predict(self, windows: np.ndarray) -> np.ndarray:
         return self.predict_horizon(windows)[:, :, 0]
-
-
-def choose_gates(sse, counts, gates, *, rule: str = "pooled") -> dict:
-    """The fallback distance ``d_star_j`` per horizon from held-out errors of ``T`` held-out sets.
-
-    ``sse: (T, G, k)`` summed squared displacement errors of candidate ``gates: (G,)`` (m; ``0``
-    = the vehicle-free model) on held-out set ``t`` of ``counts[t]`` samples
-    (:meth:`CoupledPredictor.gate_errors`). ``d_star_j`` is the admissible candidate of least
-    pooled MSE ``sum_t sse_t / sum_t counts_t``, ties to the smaller distance. ``rule="pooled"``:
-    every candidate is admissible; ``"every_set"``: only those whose MSE is no larger than the
-    vehicle-free model's on every held-out set (``0`` always is).
-    Returns ``{"d_star": [k], "held_out_mse": {gate: [k]}, "admissible": {gate: [k]}}``.
-    """
-    check_choice(rule, "gate rule", GATE_RULES)
-    sse, counts, gates = np.asarray(sse, float), np.asarray(counts, float), [float(g) for g in gates]
-    if sse.ndim != 3 or sse.shape[:2] != (len(counts), len(gates)):
-        raise ShapeError(f"sse must have shape (T, G, k) = ({len(counts)}, {len(gates)}, k); got {sse.shape}")
-    if 0.0 not in gates:
-        raise ConfigError(f"gates must include 0 (the vehicle-free model); got {gates}")
-    zero = gates.index(0.0)
-    mse_t = sse / counts[:, None, None]
-    admissible = np.all(mse_t <= mse_t[:, zero:zero + 1] * (1 + 1e-12), axis=0)  # (G, k)
-    if rule == "pooled":
-        admissible[:] = True
-    pooled = sse.sum(axis=0) / counts.sum()
-    order = np.argsort(gates, kind="stable")
-    best = []
-    for j in range(sse.shape[2]):
-        cand = [g for g in order if admissible[g, j]]
-        best.append(gates[min(cand, key=lambda g: (pooled[g, j], gates[g]))])
-    return {"d_star": best, "rule": rule, "held_out_mse": {g: pooled[i].tolist() for i, g in enumerate(gates)},
-            "held_out_mse_per_set": mse_t.tolist()}
 
 
 @dataclass(frozen=True)
