@@ -109,3 +109,46 @@ def test_the_front_door_offers_the_pipeline_and_loads_no_pytorch_until_used():
     code = "import sys, sparc; print('torch' in sys.modules, 'matplotlib' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False False"
+
+
+def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan)."""
+    index, low, stack, on, found, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while not component or component[-1] != v:
+                component.append(stack.pop())
+                on.discard(component[-1])
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in graph:
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_no_import_circle_in_the_package():
+    """No two modules import each other, directly or through others, at any depth (inside a
+    function or under ``TYPE_CHECKING`` as well): the layers read one way. ``import sparc``'s lazy
+    loader names modules by string and is no edge."""
+    graph = {}
+    for name, path in MODULES.items():
+        imported = set()
+        for module, names in _imports(name, path):
+            imported |= {module} | {f"{module}.{n}" for n in names}
+        graph[name] = {m for m in imported if m in MODULES and m not in (name, "sparc")}
+    assert _cycles(graph) == []
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # the check itself

@@ -125,11 +125,13 @@ def test_shard_store_misses_when_anything_the_shards_depend_on_changes(tmp_path,
 def test_a_controllers_fingerprint_sees_sets_and_not_the_standard_librarys_state(monkeypatch):
     import logging
 
-    before = Logged().fingerprint()
+    from sparc._io import fingerprint
+
+    before = fingerprint(Logged())
     logging.getLogger("sparc.test.another").addHandler(logging.NullHandler())
-    assert Logged().fingerprint() == before
+    assert fingerprint(Logged()) == before
     monkeypatch.setattr(Logged, "lanes", {1, 3})
-    assert Logged().fingerprint() != before
+    assert fingerprint(Logged()) != before
 
 
 def test_stored_shards_are_not_reused_after_the_pedestrian_model_changed(tmp_path, monkeypatch):

@@ -5,8 +5,10 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import io
 import json
 import os
+import pickle
 import sys
 import tempfile
 import types
@@ -125,6 +127,50 @@ def jsonable(obj):
 def digest(content) -> str:
     """SHA-256 (hex) of ``content``'s canonical JSON (keys sorted): equal content, equal digest in any process."""
     return hashlib.sha256(_canonical(content)).hexdigest()
+
+
+def _tensor_from(array):
+    import torch
+
+    return torch.from_numpy(array)
+
+
+class _ContentPickler(pickle.Pickler):
+    """Pickles tensors as their values, so equal states give equal bytes in any process, and
+    collects in ``classes`` the classes of the objects it pickles that hold class-level parameters
+    of your own (:func:`sparc._io.class_parameters`)."""
+
+    def __init__(self, file):
+        super().__init__(file)
+        self.classes: set[type] = set()
+        self._checked: set[type] = set()
+
+    def reducer_override(self, obj):
+        cls = type(obj)
+        if cls not in self._checked:
+            self._checked.add(cls)
+            if class_parameters(cls):
+                self.classes.add(cls)
+        if cls.__module__.startswith("torch"):
+            import torch
+
+            if isinstance(obj, torch.Tensor):
+                return _tensor_from, (obj.detach().cpu().numpy(),)
+        return NotImplemented
+
+
+def fingerprint(obj) -> str:
+    """Digest of everything an object's behaviour depends on, the key of a stored result made
+    with it (e.g. a controller's simulation shards): its pickled state and the class-level
+    parameters (:func:`class_parameters`) of your own classes, of the object and of every object it
+    holds (predictor, filter, system), the same in every process (tensors by value: plain
+    pickling names a tensor's storage by its memory address)."""
+    buf = io.BytesIO()
+    pickler = _ContentPickler(buf)
+    pickler.dump(obj)
+    classes = sorted(pickler.classes, key=lambda c: (c.__module__, c.__qualname__))
+    pickler.dump(digest([(c.__module__, c.__qualname__, describe(class_parameters(c))) for c in classes]))
+    return hashlib.sha256(buf.getvalue()).hexdigest()
 
 
 _PACKAGE = Path(__file__).resolve().parent

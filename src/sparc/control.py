@@ -6,13 +6,12 @@ control, the region it kept out of (if any) and the filter's diagnostics.
 
 from __future__ import annotations
 
-import pickle
 from abc import ABC, abstractmethod
 from typing import NamedTuple
 
 import numpy as np
 
-from sparc._io import class_parameters, describe, digest
+from sparc._io import class_parameters, describe
 from sparc._validation import as_array, check_alpha, check_positive
 from sparc.conformal import BoxRegion, ConformalCalibrator, horizon_boxes
 from sparc.errors import ConfigError
@@ -76,54 +75,9 @@ class Controller(ABC):
         """Learn from the agents' realised next positions ``y_next: (batch, N, 2)`` (e.g. adaptive
         conformal inference); a no-op by default."""
 
-    def fingerprint(self) -> str:
-        """Digest of everything the controller's behaviour depends on: its pickled state and the
-        class-level parameters (:func:`sparc._io.class_parameters`) of your own classes, of the
-        controller and of every object it holds (predictor, filter, system), the same in every
-        process (tensors by value: plain pickling names a tensor's storage by its memory address)."""
-        import hashlib
-        import io
-
-        buf = io.BytesIO()
-        pickler = _ContentPickler(buf)
-        pickler.dump(self)
-        classes = sorted(pickler.classes, key=lambda c: (c.__module__, c.__qualname__))
-        pickler.dump(digest([(c.__module__, c.__qualname__, describe(class_parameters(c))) for c in classes]))
-        return hashlib.sha256(buf.getvalue()).hexdigest()
-
     def describe(self) -> dict:
         """Identity of the controller for results tables."""
         return {"name": self.name, "score": self.score, "alpha": self.alpha, "event": self.event}
-
-
-def _tensor_from(array):
-    import torch
-
-    return torch.from_numpy(array)
-
-
-class _ContentPickler(pickle.Pickler):
-    """Pickles tensors as their values, so equal states give equal bytes in any process, and
-    collects in ``classes`` the classes of the objects it pickles that hold class-level parameters
-    of your own (:func:`sparc._io.class_parameters`)."""
-
-    def __init__(self, file):
-        super().__init__(file)
-        self.classes: set[type] = set()
-        self._checked: set[type] = set()
-
-    def reducer_override(self, obj):
-        cls = type(obj)
-        if cls not in self._checked:
-            self._checked.add(cls)
-            if class_parameters(cls):
-                self.classes.add(cls)
-        if cls.__module__.startswith("torch"):
-            import torch
-
-            if isinstance(obj, torch.Tensor):
-                return _tensor_from, (obj.detach().cpu().numpy(),)
-        return NotImplemented
 
 
 class ReferenceController(Controller):

@@ -14,7 +14,6 @@ from sparc.errors import ConfigError, ShapeError
 
 if TYPE_CHECKING:
     from sparc.control import Action
-    from sparc.simulation import SimulationResult
 
 __all__ = ["EVENTS", "Z95", "ControllerMetrics", "clopper_pearson", "event_coverage", "summarise"]
 
@@ -280,8 +279,10 @@ def event_coverage(summary: EpisodeSummary, event: str, agents: int) -> tuple[fl
     return _mean_ci(covered[has] / total[has])
 
 
-def summarise(result: SimulationResult, reference_rate: float | None = None) -> ControllerMetrics:
-    """Metrics of one closed-loop run; ``reference_rate`` gives the paper's relative rate."""
+def summarise(result, reference_rate: float | None = None) -> ControllerMetrics:
+    """Metrics of one closed-loop run, a :class:`sparc.simulation.SimulationResult` (its
+    ``summary``, ``episodes``, ``agents`` and ``controller``); ``reference_rate`` gives the paper's
+    relative rate."""
     s, n = result.summary, result.episodes
     hit = s.collided
     k = int(hit.sum())

@@ -217,7 +217,7 @@ class ShardStore:
     version, SPARC's version and the digest of its sources (:func:`sparc._io.sources_digest`),
     the scenario's full description (:meth:`Scenario.to_dict`: its fields, its system's and its
     agent model's parameters), the controller (its pickled state, weights included, and its
-    class-level parameters: :meth:`Controller.fingerprint`), the seed, the number of episodes,
+    class-level parameters: :func:`sparc._io.fingerprint`), the seed, the number of episodes,
     the shard size and the recorded episodes. Change any of them and the store misses. Your own
     code is named, not read: after editing a method's body of your own model, use a fresh
     directory. A corrupt file is recomputed, never trusted.
@@ -228,10 +228,10 @@ class ShardStore:
         from pathlib import Path
 
         from sparc import __version__
-        from sparc._io import digest, sources_digest
+        from sparc._io import digest, fingerprint, sources_digest
 
         key = {"format": SHARD_VERSION, "sparc": __version__, "sources": sources_digest(),
-               "scenario": scenario.to_dict(), "controller": controller.fingerprint(), "seed": int(seed),
+               "scenario": scenario.to_dict(), "controller": fingerprint(controller), "seed": int(seed),
                "episodes": int(episodes), "shard_size": int(shard_size), "record": int(record)}
         self.directory = Path(directory) / digest(key)[:24]
 
