@@ -122,7 +122,7 @@ def test_autodiff_position_acceleration_of_a_nonlinear_position(rng):
 
 
 def test_functional_system_in_the_second_order_filter_matches_the_analytic_one(rng):
-    from sparc.conformal import BoxRegion
+    from sparc.regions import BoxRegion
     from sparc.safety import SafetyFilter
 
     x = np.column_stack([rng.uniform(-5, 0, 30), rng.normal(size=30), rng.uniform(0, 5, 30), rng.normal(size=30)])

@@ -48,7 +48,7 @@ def test_the_digest_changes_with_any_file_and_only_then(tmp_path):
 
 
 @pytest.mark.skipif(numba.config.DISABLE_JIT, reason="NUMBA_DISABLE_JIT=1: no kernels, plain functions")
-@pytest.mark.parametrize("module", ["sparc._numerics", "sparc.conformal", "sparc.safety", "sparc.metrics",
+@pytest.mark.parametrize("module", ["sparc._numerics", "sparc.regions", "sparc.safety", "sparc.metrics",
                                     "sparc.prediction", "sparc.data", "sparc.scenarios",
                                     "sparc.models.social_force", "sparc.models.pedestrians"])
 def test_every_kernel_is_stamped_with_the_package_digest(module):

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from sparc.conformal import BoxRegion, ConformalCalibrator, conformal_quantile, conformal_rank
+from sparc.conformal import ConformalCalibrator, conformal_quantile, conformal_rank
 from sparc.errors import IncorrectOrderError, ShapeError
+from sparc.regions import BoxRegion
 
 
 @pytest.mark.parametrize("n, alpha, k", [(9, 0.1, 9), (19, 0.15, 17), (99, 0.05, 95), (999, 0.15, 850), (1000, 0.15, 851),

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from baseline import baseline
-from sparc.conformal import BoxRegion
 from sparc.errors import ConfigError, ShapeError
 from sparc.models.vehicles import DoubleIntegrator2D, RoadVehicle1D
+from sparc.regions import BoxRegion
 from sparc.safety import PathFilter, SafetyFilter, closest_allowed, excluded_interval
 from sparc.systems import ControlAffineSystem, FunctionalSystem
 

@@ -5,7 +5,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from sparc.conformal import BoxRegion, conformal_quantile, conformal_rank
+from sparc.conformal import conformal_quantile, conformal_rank
+from sparc.regions import BoxRegion
 from sparc.safety import solve_cbf_qp
 
 finite = st.floats(-1e3, 1e3, allow_nan=False, allow_infinity=False)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from oracle import clarabel_margin, clarabel_qp
-from sparc.conformal import BoxRegion
+from sparc.regions import BoxRegion
 from sparc.safety import BarrierValue, SafetyFilter, solve_cbf_qp, solve_qp_daqp
 from sparc.systems import FunctionalSystem
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from oracle import clarabel_qp
-from sparc.conformal import BoxRegion
 from sparc.errors import ShapeError
 from sparc.models.vehicles import DoubleIntegrator2D, RoadVehicle1D
+from sparc.regions import BoxRegion
 from sparc.safety import PathFilter, SafetyFilter, region_barrier, solve_cbf_qp, solve_qp_daqp
 from sparc.systems import ControlAffineSystem
 

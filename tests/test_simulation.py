@@ -329,8 +329,8 @@ def test_a_dropped_episode_is_one_whose_last_region_was_scored():
     """The control of an episode that finished still moves the agents its last multi-step region
     is scored on; dropping it one step too early changes the horizon coverage counts."""
     from sparc.agents import AgentModel
-    from sparc.conformal import BoxRegion
     from sparc.control import Action, Controller
+    from sparc.regions import BoxRegion
 
     class NoisyFollower(AgentModel):
         sees_control = True

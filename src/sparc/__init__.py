@@ -25,7 +25,7 @@ _EXPORTS = {
     "collect": "data", "TrajectoryDataset": "data",
     "Predictor": "prediction", "HorizonPredictor": "prediction",
     "MLPPredictor": "mlp", "TrainConfig": "mlp", "train_mlp": "mlp",
-    "ConformalCalibrator": "conformal", "HorizonCalibrator": "conformal", "BoxRegion": "conformal",
+    "ConformalCalibrator": "conformal", "HorizonCalibrator": "conformal", "BoxRegion": "regions",
     "SafetyFilter": "safety", "PathFilter": "safety",
     "Controller": "control", "ReferenceController": "control", "SPARCController": "control",
     "simulate": "simulation", "summarise": "metrics",

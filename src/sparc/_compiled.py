@@ -2,7 +2,7 @@
 
 numba keys a cached kernel on its own bytecode and its own file's contents. A kernel compiles in
 the compiled functions it calls from other modules (:func:`sparc._numerics.clip`,
-:func:`sparc.conformal.box_distance`, ...), so after an edit or a ``git pull`` into an editable
+:func:`sparc.regions.box_distance`, ...), so after an edit or a ``git pull`` into an editable
 install that changes only those, its cached copy would run the old code. A :func:`kernel` is
 cached where numba would cache it (``NUMBA_CACHE_DIR``, the module's ``__pycache__``, the
 user-wide cache, ...), but its cache index is stamped with :func:`sparc._io.sources_digest`, a

@@ -13,9 +13,10 @@ import numpy as np
 
 from sparc._io import class_parameters, describe
 from sparc._validation import as_array, check_alpha, check_positive
-from sparc.conformal import BoxRegion, ConformalCalibrator, horizon_boxes
+from sparc.conformal import ConformalCalibrator
 from sparc.errors import ConfigError
 from sparc.prediction import Predictor
+from sparc.regions import BoxRegion, horizon_boxes
 from sparc.safety import FilterResult, PathFilter, SafetyFilter
 
 __all__ = ["Observation", "Action", "Controller", "ReferenceController", "SPARCController"]

@@ -22,8 +22,8 @@ import numpy as np
 from sparc._compiled import kernel
 from sparc._numerics import clip, norm2d
 from sparc._validation import check_bounds, check_choice, check_positive, check_positive_int
-from sparc.conformal import BoxRegion, box_distance
 from sparc.errors import ConfigError, ConfigTypeError, ShapeError
+from sparc.regions import BoxRegion, box_distance
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["BarrierValue", "region_barrier", "QPSolution", "verified", "solve_cbf_qp", "solve_qp_daqp", "SafetyFilter",
@@ -55,7 +55,7 @@ def region_barrier(system: ControlAffineSystem, x: np.ndarray, region: BoxRegion
 def _region_rows(p, jac, centre, half, d_safe, h, grad):
     """:func:`region_barrier` into ``h: (batch, N)`` and ``grad: (batch, N, n)``: ``h = d - d_safe``
     and ``grad = n_0 J_0 + n_1 J_1`` (from 0.0, as numpy's einsum) for the distance ``d`` and its
-    gradient ``n`` (:func:`sparc.conformal.box_distance`) from ``p: (batch, 2)`` to each box
+    gradient ``n`` (:func:`sparc.regions.box_distance`) from ``p: (batch, 2)`` to each box
     ``centre, half: (batch, N, 2)``, ``jac: (batch, 2, n)`` the position's jacobian."""
     for b in range(centre.shape[0]):
         for k in range(centre.shape[1]):
