@@ -350,7 +350,7 @@ class _TimedFilter:
 def bench_qp(cfg: BenchConfig, setup: Setup) -> list[dict]:
     import torch
 
-    from sparc.conformal import BoxRegion
+    from sparc.regions import BoxRegion
     from sparc.safety import SafetyFilter
     from sparc.simulation import simulate
 
@@ -458,9 +458,9 @@ def bench_training(cfg: BenchConfig) -> list[dict]:
     try:
         for name, batch, threads, epochs in plan:
             torch.set_num_threads(threads)
-            config = TrainConfig(epochs=epochs, batch_size=batch, hidden=(64, 64), seed=0)
+            config = TrainConfig(epochs=epochs, batch_size=batch, hidden=(64, 64))
             start = time.perf_counter()
-            model, result = train_mlp(x, y, config, val_inputs=xv, val_targets=yv)
+            model, result = train_mlp(x, y, config, seed=0, val_inputs=xv, val_targets=yv)
             wall = time.perf_counter() - start
             per_s = result.samples * epochs / result.seconds
             seconds = result.samples * cfg.epochs / per_s  # = result.seconds unless extrapolated
@@ -700,8 +700,8 @@ def bench_path_filter(cfg: BenchConfig) -> list[dict]:
     constant-velocity forecast of the paper's social-force pedestrians, half-widths ``j dt (0.3,
     1.6)`` m (the size of a per-pedestrian calibration at alpha 0.15)."""
     import _baseline
-    from sparc.conformal import BoxRegion
     from sparc.models.scenarios import AuthorsScenario
+    from sparc.regions import BoxRegion
     from sparc.safety import PathFilter
 
     old = _baseline.load_or_none("safety")

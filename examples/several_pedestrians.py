@@ -14,7 +14,6 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from sparc.mlp import TrainConfig
 from sparc.studies.paper import PaperStudyConfig, run_pedestrians
 
 
@@ -25,8 +24,8 @@ def main(argv=None) -> None:
     config = PaperStudyConfig.default(alpha_sweep=(), figures=False)
     counts = (1, 3, 9)
     if args.small:
-        config = config.replace(train_trajectories=60, val_trajectories=10, cal_trajectories=60,
-                                train=TrainConfig(epochs=2), episodes=400, alphas=(0.15,), record=0)
+        config = config.replace(**{"fit.train_trajectories": 60, "fit.val_trajectories": 10, "fit.cal_trajectories": 60,
+                                   "fit.train.epochs": 2}, episodes=400, alphas=(0.15,), record=0)
         counts = (1, 3)
     with tempfile.TemporaryDirectory() as out:
         run_pedestrians(config, counts, out=out)

@@ -16,7 +16,6 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from sparc.mlp import TrainConfig
 from sparc.studies.paper import PaperStudyConfig, run
 
 
@@ -26,8 +25,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     config = PaperStudyConfig.vehicle2d(figures=False)
     if args.small:
-        config = config.replace(train_trajectories=60, val_trajectories=10, cal_trajectories=60,
-                                train=TrainConfig(epochs=2), episodes=100, alphas=(0.15,), record=0)
+        config = config.replace(**{"fit.train_trajectories": 60, "fit.val_trajectories": 10, "fit.cal_trajectories": 60,
+                                   "fit.train.epochs": 2}, episodes=100, alphas=(0.15,), record=0)
     with tempfile.TemporaryDirectory() as out:
         run(config, out=out)
         print((Path(out) / "table.md").read_text())

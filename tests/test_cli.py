@@ -17,8 +17,9 @@ FAST = cli.SCHEDULER_TIMEOUT + 3.0
 
 
 @pytest.fixture(scope="module", autouse=True)
-def _parser_imported():
-    cli._parser()  # the studies' imports (PyTorch among them) out of the timed calls
+def _handlers_imported():
+    """The handlers' imports (PyTorch among them) out of the timed calls."""
+    from sparc.studies import alarm, guarantees, real, sweep  # noqa: F401
 
 
 @pytest.fixture
@@ -106,7 +107,7 @@ def test_out_that_is_a_file_or_below_one_is_refused(command, files, capsys, no_w
 
 
 def test_evaluate_with_a_fitted_directory_or_missing_file_is_refused(files, capsys, no_work):
-    for command in (["evaluate", *TINY, "--out", files / "o"], ["study", "alarm", "--out", files / "o"]):
+    for command in (["evaluate", *TINY[:2], *TINY[6:], "--out", files / "o"], ["study", "alarm", "--out", files / "o"]):
         line = _refused([*command, "--fitted", files / "dir"], capsys)
         assert line == (f"sparc: error: --fitted must be a saved fit (a file such as OUT/fitted.sparc); got "
                         f"'{files / 'dir'}', which is a directory")
@@ -239,3 +240,68 @@ def test_good_input_reaches_the_command_and_the_checks_make_nothing(files, monke
     assert [a.out for a in reached] == [files / "new" / "deeper", files / "dir"] and not (files / "new").exists()
     config = cli._config(reached[0])
     assert config.closed_loop.trajectories == 5 and config.closed_loop.certify_trajectories == 10
+
+
+# ------------------------------------------------------------------- one parser, nested names, no PyTorch
+
+def _imports_torch(code: str) -> bool:
+    """Whether running ``code`` in a fresh interpreter leaves PyTorch in ``sys.modules``."""
+    import subprocess
+    import sys
+
+    probe = f"import sys\n{code}\nprint('torch' in sys.modules)"
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.strip().splitlines()[-1] == "True"
+
+
+@pytest.mark.parametrize("code", [
+    "from sparc import cli\ncli._parser()",
+    "from sparc import cli\nassert cli.main(['--version']) == 0",
+    "from sparc import cli\ntry:\n    cli.main(['--help'])\nexcept SystemExit as e:\n    assert e.code == 0",
+    "from sparc import cli\ntry:\n    cli.main(['study', 'guarantees', '--help'])\nexcept SystemExit as e:\n"
+    "    assert e.code == 0",
+], ids=["parser", "--version", "--help", "study guarantees --help"])
+def test_the_parser_version_and_help_import_no_torch(code):
+    assert not _imports_torch(code)
+    assert _imports_torch("from sparc.studies import guarantees")  # the probe sees PyTorch where it is
+
+
+def _subcommands(parser):
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield name, sub
+                yield from _subcommands(sub)
+
+
+def test_shared_options_have_one_declaration():
+    """``--seed``, ``--workers``, ``--threads``, ``--full``, ``--episodes``, ``--quiet`` read the same in
+    every command that takes them, and every command takes ``--out`` and ``--quiet``."""
+    helps, commands = {}, dict(_subcommands(cli._parser()))
+    for name, sub in commands.items():
+        options = {a.dest: a for a in sub._actions}
+        if "handler" not in {k for k, v in sub._defaults.items()}:
+            continue  # a group (study, benchmark)
+        assert {"out", "quiet"} <= set(options), name
+        for dest in cli._SHARED:
+            if dest in options:
+                helps.setdefault(dest, set()).add(options[dest].help)
+    assert {dest: len(h) for dest, h in helps.items()} == {dest: 1 for dest in cli._SHARED}
+
+
+@pytest.mark.parametrize("argv, key, value", [
+    (["--seed", "3"], "fit.seed", 3), (["--epochs", "2"], "fit.train.epochs", 2),
+    (["--train-trajectories", "30"], "fit.train_trajectories", 30), (["--episodes", "40"], "episodes", 40),
+])
+def test_options_set_the_config_at_their_nested_names(argv, key, value):
+    args = cli._parser().parse_args(["reproduce", *argv])
+    config = cli._config(args)
+    node = config
+    for part in key.split("."):
+        node = getattr(node, part)
+    assert node == value and cli._CONFIG_KEYS[argv[0][2:].replace("-", "_")] == key
+    full = cli._config(cli._parser().parse_args(["study", "vehicle2d", "--full", *argv]))
+    assert full.fit.horizon == 10 and full.fit.cal_trajectories == 1_000

@@ -5,11 +5,11 @@ import pytest
 from sparc._io import read_results
 from sparc.cli import main
 from sparc.errors import ConfigError, FileFormatError
-from sparc.mlp import TrainConfig
+from sparc.pipeline import FitConfig
 from sparc.studies.paper import PaperStudyConfig, evaluate, run
 
-TINY = dict(train_trajectories=60, val_trajectories=10, cal_trajectories=60, train=TrainConfig(epochs=2),
-            episodes=600, alpha_sweep=(0.1, 0.3), record=20, shard_size=250)
+TINY = {"fit.train_trajectories": 60, "fit.val_trajectories": 10, "fit.cal_trajectories": 60, "fit.train.epochs": 2,
+        "episodes": 600, "alpha_sweep": (0.1, 0.3), "record": 20, "shard_size": 250}
 
 CONTRACT = {"name", "score", "alpha", "episodes", "collisions", "collision_rate", "collision_ci95",
             "relative_collision_rate", "collisions_while_stopped", "infeasible_steps", "coverage_step",
@@ -66,6 +66,27 @@ def test_evaluate_reuses_the_fit(study, tmp_path):
     assert again.results["controllers"] == result.results["controllers"]
 
 
+def test_evaluate_takes_the_fit_config_of_the_fit(study):
+    """The evaluated config is the study's with the stored fit's config: its seed (hence the same
+    episodes), sizes, history and horizon, not the ones of the config given."""
+    result, out = study
+    other = PaperStudyConfig.default(**TINY, figures=False).replace(**{"fit.seed": 5, "fit.train_trajectories": 30})
+    again = evaluate(other, out / "fitted.sparc")
+    assert again.results["config"]["fit"] == result.results["config"]["fit"]
+    assert again.results["seed"] == 0 and again.results["controllers"] == result.results["controllers"]
+
+
+def test_a_stored_fit_serves_exactly_the_study_of_its_fit_config(study, tmp_path):
+    """``fitted.config == config.fit`` decides reuse: the same fit config reuses it, one epoch more refits."""
+    from sparc.studies import paper
+
+    _, out = study
+    config = PaperStudyConfig.default(**TINY, figures=False)
+    assert paper._load_fitted(config, out) is not None
+    assert paper._load_fitted(config.replace(**{"fit.train.epochs": 3}), out) is None
+    assert paper._load_fitted(config.replace(**{"fit.seed": 1}), out) is None
+
+
 def test_evaluate_refuses_a_fit_for_another_scenario(study):
     _, out = study
     from sparc.models.scenarios import CrosswalkScenario
@@ -85,8 +106,10 @@ def test_cli_reproduce_and_bad_input(tmp_path, capsys):
 
 @pytest.mark.parametrize("changes, msg", [
     ({"alphas": (0.15, 1.0)}, "PaperStudyConfig alpha must be a number in the open interval (0, 1); got 1.0"),
-    ({"history": 0}, "PaperStudyConfig.history must be an integer >= 1; got 0"),
+    ({"fit.history": 0}, "FitConfig.history must be an integer >= 1; got 0"),
     ({"gamma": -1.0}, "PaperStudyConfig.gamma must be > 0; got -1.0"),
+    ({"fit": {"seed": 1}}, "PaperStudyConfig.fit must be a sparc.pipeline.FitConfig; got dict"),
+    ({"gamma.rate": 1}, "gamma holds no nested config (float); got the keys gamma.rate"),
 ])
 def test_config_errors(changes, msg):
     with pytest.raises(ValueError, match=re.escape(msg)):
@@ -96,9 +119,27 @@ def test_config_errors(changes, msg):
 @pytest.mark.parametrize("make", [PaperStudyConfig.default, PaperStudyConfig.full, PaperStudyConfig.vehicle2d,
                                   PaperStudyConfig.default().replace])
 def test_config_rejects_unknown_keys(make):
-    with pytest.raises(ConfigError, match=re.escape("unknown PaperStudyConfig keys ['epochs']; known keys: scenario, "
-                                                    "collection, train_trajectories")):
+    with pytest.raises(ConfigError, match=re.escape("unknown PaperStudyConfig key 'epochs'; known keys: scenario, "
+                                                    "collection, fit, gamma")):
         make(epochs=3)
+    with pytest.raises(ConfigError, match=re.escape("unknown FitConfig key 'fit.epochs'; known keys of fit: "
+                                                    "train_trajectories, val_trajectories")):
+        make(**{"fit.epochs": 3})
+
+
+def test_presets_are_changes_of_the_defaults():
+    """One home per value: the presets change the defaults' nested fields, a preset's changes come
+    before the caller's, and the paper's scale composes with the 2-D vehicle's preset."""
+    from sparc.studies.paper import FULL_SCALE
+
+    full = PaperStudyConfig.full()
+    assert (full.fit.train_trajectories, full.fit.train.epochs, full.episodes) == (10_000, 50, 100_000)
+    assert full.fit.train.batch_size == FitConfig().train.batch_size and full.fit.seed == 0
+    assert PaperStudyConfig.full(**{"fit.train.epochs": 2}).fit.train.epochs == 2
+    both = PaperStudyConfig.vehicle2d(**FULL_SCALE)
+    assert (both.fit.horizon, both.fit.train.epochs, both.episodes, both.relative_degree) == (10, 50, 100_000, 2)
+    assert PaperStudyConfig.default().seeds() == PaperStudyConfig.default(**{"fit.train.epochs": 1}).seeds()
+    assert PaperStudyConfig.default().seeds() != PaperStudyConfig.default(**{"fit.seed": 1}).seeds()
 
 
 def test_results_file_refuses_corruption(study, tmp_path):
@@ -118,7 +159,7 @@ def test_nothing_is_reused_through_the_same_out_after_the_library_sources_change
     from sparc import _io
     from sparc.studies import paper
 
-    small = dict(TINY, train_trajectories=30, episodes=100, alphas=(0.15,), alpha_sweep=(), figures=False)
+    small = dict(TINY, **{"fit.train_trajectories": 30}, episodes=100, alphas=(0.15,), alpha_sweep=(), figures=False)
     config = PaperStudyConfig.default(**small, controllers=("reference", "cbf:joint"))
     first = run(config, out=tmp_path)
     shards = {p.name for p in (tmp_path / "shards").iterdir()}
@@ -137,7 +178,7 @@ def test_changed_pedestrian_model_is_not_reused_through_the_same_out(tmp_path, m
     reference row included, survives a change to the user's pedestrian model."""
     from user_models import Walker, WalkerCrosswalk
 
-    small = dict(TINY, train_trajectories=30, episodes=300, alphas=(0.15,), alpha_sweep=(), figures=False)
+    small = dict(TINY, **{"fit.train_trajectories": 30}, episodes=300, alphas=(0.15,), alpha_sweep=(), figures=False)
     config = PaperStudyConfig.default(**small, scenario=WalkerCrosswalk(), controllers=("reference", "cbf:joint"))
     first = run(config, out=tmp_path).results["controllers"]
     monkeypatch.setattr(Walker, "speed", 3.0)

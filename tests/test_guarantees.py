@@ -1,4 +1,3 @@
-import argparse
 import json
 import re
 
@@ -13,8 +12,9 @@ from sparc.data import collect, residuals
 from sparc.metrics import EpisodeSummary
 from sparc.mlp import TrainConfig
 from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario, CrosswalkScenario2D
-from sparc.safety import SafetyFilter
 from sparc.monitor import OpenLoopMonitor
+from sparc.pipeline import stage_seeds
+from sparc.safety import SafetyFilter
 from sparc.simulation import simulate
 from sparc.studies.baselines import (
     ACIController,
@@ -33,9 +33,9 @@ from sparc.studies.baselines import (
     train_decoupled,
 )
 from sparc.studies.guarantees import (
+    RECALIBRATION,
     SWEEP_VARIANTS,
     GuaranteeStudyConfig,
-    add_parser,
     attribute_collisions,
     main_from_args,
     near_vehicle_coverage,
@@ -43,6 +43,7 @@ from sparc.studies.guarantees import (
     run,
     step_coverage,
 )
+from sparc.studies.paper import PaperStudyConfig
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -336,8 +337,9 @@ def test_reference_speeds_are_the_simulated_ones(short_scenario):
 
 # ------------------------------------------------------------------------------------------ the study
 
-TINY = dict(train_trajectories=40, val_trajectories=10, cal_trajectories=40, train=TrainConfig(epochs=1),
-            episodes=300, shard_size=150, sweep_alphas=(0.15, 0.3), clear_episodes=50, recalibration_trajectories=40)
+TINY = {"fit.train_trajectories": 40, "fit.val_trajectories": 10, "fit.cal_trajectories": 40, "fit.train.epochs": 1,
+        "episodes": 300, "shard_size": 150, "sweep_alphas": (0.15, 0.3), "clear_episodes": 50,
+        "recalibration.trajectories": 40}
 
 
 def test_tiny_study_end_to_end(tmp_path):
@@ -354,15 +356,21 @@ def test_tiny_study_end_to_end(tmp_path):
     assert {(r["variant"], r["alpha"]) for r in doc["sweep"]} == {(v, a) for v in SWEEP_VARIANTS for a in (0.15, 0.3)}
     for r in doc["rows"]:
         assert r["episodes"] == 300
-        causes = [r["collisions_infeasible"], r["collisions_stopped"], r["collisions_other"],
-                  r["collisions_outside_region"] or 0]
-        assert sum(causes) == r["collisions"]
+        causes = r["collision_causes"]
+        assert causes["infeasible"] + causes["stopped"] + causes["other"] + (causes["outside_region"] or 0) == \
+            r["collisions"]
         if r["coverage_step"] is not None:
             assert 0 <= r["coverage_episode"] <= r["coverage_step"] <= 1
+            assert r["coverage_step_ci95"][0] <= r["coverage_step"] <= r["coverage_step_ci95"][1]
     ref = closed["reference"]
-    assert ref["coverage_step"] is None and ref["collisions_outside_region"] is None
+    assert ref["coverage_step"] is None and ref["collision_causes"]["outside_region"] is None
+    assert (closed["sparc_joint"]["guarantee_event"], closed["one_step_joint"]["guarantee_event"]) == ("episode", "step")
     assert 0 <= ref["cleared"] <= 1 and closed["sparc_joint"]["clear_time_s"] >= ref["clear_time_s"] - 1e-9
-    assert doc["recalibration"]["0.15"]["iterations"] >= 1
+    recalibrated = doc["recalibration"]["0.15"]
+    assert recalibrated["iterations"] >= 1 and recalibrated["certificate"] is None
+    assert recalibrated["deployment"]["config"] == {**RECALIBRATION.to_dict(), "trajectories": 40}
+    assert closed["recalibrated_joint"]["name"] == "sparc_recalibrated"
+    assert doc["config"]["fit"]["train"]["epochs"] == 1 and "seed" not in doc["config"]["fit"]["train"]
     assert {c["run"] for c in doc["coupling"]} == {"sparc_joint (closed loop)", "decoupled_joint (closed loop)",
                                                    "sparc_joint (open loop)", "decoupled_joint (open loop)"}
     table = (tmp_path / "guarantees_table.md").read_text()
@@ -374,12 +382,18 @@ def test_tiny_study_end_to_end(tmp_path):
 def test_config_rejects_bad_values_and_unknown_keys():
     with pytest.raises(ValueError, match=re.escape("GuaranteeStudyConfig.alpha must be a number in the open interval")):
         GuaranteeStudyConfig.default(alpha=1.5)
-    with pytest.raises(ValueError, match=re.escape("unknown PaperStudyConfig keys ['bogus']")):
+    with pytest.raises(ValueError, match=re.escape("unknown GuaranteeStudyConfig key 'bogus'; known keys: scenario")):
         GuaranteeStudyConfig.default(bogus=1)
+    with pytest.raises(ValueError, match=re.escape("GuaranteeStudyConfig.fit.horizon must be 1; got 3")):
+        GuaranteeStudyConfig.default(**{"fit.horizon": 3})
     config = GuaranteeStudyConfig.default(episodes=123, aci_eta=0.1)
-    assert (config.paper.episodes, config.aci_eta) == (123, 0.1)
-    assert config.replace(seed=3).paper.seed == 3 and config.replace(seed=3).aci_eta == 0.1
-    assert GuaranteeStudyConfig.full().paper.episodes == 100_000
+    assert (config.episodes, config.aci_eta) == (123, 0.1)
+    assert config.replace(**{"fit.seed": 3}).fit.seed == 3 and config.replace(**{"fit.seed": 3}).aci_eta == 0.1
+    assert config.replace(**{"fit.seed": 3}).seeds()["train"] == stage_seeds(3)["train"]
+    full = GuaranteeStudyConfig.full()
+    assert (full.episodes, full.fit.train_trajectories, full.fit.train.epochs) == (100_000, 10_000, 50)
+    assert full.recalibration == RECALIBRATION and full.fit == PaperStudyConfig.full().fit
+    assert (RECALIBRATION.update, RECALIBRATION.tol, RECALIBRATION.max_iterations) == ("plain", 0.01, 10)
 
 
 @pytest.mark.parametrize("key, scenario, got", [
@@ -389,19 +403,18 @@ def test_config_rejects_bad_values_and_unknown_keys():
 ])
 def test_config_rejects_scenarios_the_study_cannot_run(key, scenario, got):
     with pytest.raises(ValueError, match=re.escape(
-            f"GuaranteeStudyConfig.paper.{key} must be a CrosswalkScenario with a RoadVehicle1D and a "
+            f"GuaranteeStudyConfig.{key} must be a CrosswalkScenario with a RoadVehicle1D and a "
             "CoupledGaussianPedestrian (the study times the crossing")) as info:
         GuaranteeStudyConfig.default(**{key: scenario})
     assert str(info.value).endswith(f"; got {got}")
 
 
 def test_cli_parser_and_error_path(tmp_path, capsys):
-    parser = argparse.ArgumentParser(prog="sparc")
-    study = parser.add_subparsers(dest="study")
-    add_parser(study)
-    args = parser.parse_args(["guarantees", "--episodes", "0", "--out", str(tmp_path), "--quiet", "--workers", "1"])
-    assert args.handler is main_from_args and args.seed == 0 and not args.full
-    from sparc.cli import main
+    from sparc.cli import _handler, _parser, main
+
+    args = _parser().parse_args(["study", "guarantees", "--episodes", "0", "--out", str(tmp_path), "--quiet",
+                                 "--workers", "1"])
+    assert _handler(args) is main_from_args and args.seed == 0 and not args.full
 
     assert main(["study", "guarantees", "--episodes", "0", "--out", str(tmp_path), "--quiet", "--workers", "1"]) == 2
     assert "sparc: error: --episodes must be an integer >= 1; got 0" in capsys.readouterr().err

@@ -6,16 +6,18 @@ import re
 import numpy as np
 import pytest
 
-from sparc.conformal import BoxRegion, HorizonCalibrator, conformal_rank, horizon_boxes
+from sparc.conformal import HorizonCalibrator, conformal_rank
 from sparc.control import Action, Controller, Observation, SPARCController
 from sparc.data import collect, residuals
 from sparc.errors import ShapeError
 from sparc.metrics import summarise
+from sparc.mlp import TrainConfig
 from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario
-from sparc.pipeline import FittedSPARC
+from sparc.monitor import OpenLoopMonitor
+from sparc.pipeline import FitConfig, FittedSPARC
+from sparc.regions import BoxRegion, horizon_boxes
 from sparc.safety import SafetyFilter
 from sparc.simulation import simulate
-from sparc.monitor import OpenLoopMonitor
 from sparc.studies.paper import PaperStudyConfig, _controllers
 from sparc.studies.report import claims, table_rows
 
@@ -230,7 +232,7 @@ def test_summarise_and_the_report_judge_the_calibrated_event(score):
 
 
 def test_controller_families_of_a_study():
-    auto = PaperStudyConfig(scenario=AuthorsScenario(), horizon=4)
+    auto = PaperStudyConfig(scenario=AuthorsScenario(), fit=FitConfig(horizon=4))
     assert auto.families == ("reference", "vanilla", "cbf:paper", "cbf:joint", "cbf:horizon", "path:horizon",
                              "path:horizon_agent", "path:none")
     assert PaperStudyConfig.vehicle2d().families[-1] == "cbf:horizon"       # no path filter: two inputs
@@ -238,7 +240,7 @@ def test_controller_families_of_a_study():
     with pytest.raises(ValueError, match="controllers must name some of"):
         PaperStudyConfig(controllers=("reference", "mpc"))
     one_step = PaperStudyConfig(controllers=("reference", "path:horizon_agent"))
-    with pytest.raises(ValueError, match="needs the 'horizon_agent' calibration.*horizon=1"):
+    with pytest.raises(ValueError, match="needs the 'horizon_agent' calibration.*fit.horizon=1"):
         _controllers(one_step, predictor=None, calibrators={})
 
 
@@ -302,10 +304,9 @@ def test_authors_benchmark_fits_beside_evaluation_with_the_same_results(tmp_path
 
     monkeypatch.setattr(paper, "_fit", failing_fit)
     with pytest.raises(RuntimeError, match="the second fit fails"):
-        paper.run_authors(paper.PaperStudyConfig.default(episodes=40, train_trajectories=30, val_trajectories=5,
-                                                         cal_trajectories=20, horizon=3, alphas=(0.5,),
-                                                         train=paper.TrainConfig(epochs=1), figures=False,
-                                                         progress=True),
+        paper.run_authors(paper.PaperStudyConfig.default(episodes=40, fit=FitConfig(
+            train_trajectories=30, val_trajectories=5, cal_trajectories=20, horizon=3, train=TrainConfig(epochs=1)),
+                                                         alphas=(0.5,), figures=False, progress=True),
                           counts=(1, 2), closed_loop=False, executor=_Serial())
     assert progress == {1: True, 2: False}  # the fit beside an evaluation draws no progress bars
 

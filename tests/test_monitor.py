@@ -82,9 +82,10 @@ def test_alarm_study_runs_on_a_fit_of_its_scenario_and_refuses_any_other(tmp_pat
     from sparc.pipeline import FitConfig, fit
     from sparc.studies import alarm, paper
 
-    config = paper.PaperStudyConfig.default(episodes=20, train_trajectories=30, val_trajectories=5, cal_trajectories=20,
-                                            horizon=3, alphas=(0.5,), train=TrainConfig(epochs=1), figures=False,
-                                            controllers=("reference",))
+    config = paper.PaperStudyConfig.default(episodes=20, fit=FitConfig(train_trajectories=30, val_trajectories=5,
+                                                                       cal_trajectories=20, horizon=3,
+                                                                       train=TrainConfig(epochs=1)),
+                                            alphas=(0.5,), figures=False, controllers=("reference",))
     for profile in ("constant", "stop_and_go"):
         paper.run_authors(config, counts=(1,), out=tmp_path / profile, closed_loop=False, collection_profile=profile)
     sizes = dict(reference=20, stream=20, shift=20, runs=3)

@@ -1,3 +1,4 @@
+import dataclasses
 import re
 
 import numpy as np
@@ -100,7 +101,7 @@ def test_sparc_controller_refuses_a_dt_that_is_not_finite_and_positive(dt):
 def test_same_seed_same_fit_other_seed_other_fit():
     small = FitConfig(train_trajectories=20, val_trajectories=5, cal_trajectories=20, train=TrainConfig(epochs=1))
     a, b = fit(CrosswalkScenario(), small), fit(CrosswalkScenario(), small)
-    c = fit(CrosswalkScenario(), FitConfig(**{**small.to_dict(), "train": small.train, "seed": 1}))
+    c = fit(CrosswalkScenario(), dataclasses.replace(small, seed=1))
     np.testing.assert_array_equal(a.calibrators["joint"].radius(0.1), b.calibrators["joint"].radius(0.1))
     assert not np.array_equal(a.calibrators["joint"].radius(0.1), c.calibrators["joint"].radius(0.1))
 
@@ -128,6 +129,27 @@ def test_fit_from_data_alone_takes_its_description():
     with pytest.raises(ConfigError, match=re.escape("fit needs a scenario to collect data or to calibrate in closed "
                                                     "loop; scenario=None takes data= and no deploy= (got data=None")):
         fit(None, SMALL)
+
+
+def test_a_fit_of_the_previous_format_is_refused_by_its_version(fitted, tmp_path):
+    """Version 2 fits stored ``train.seed`` (overwritten by the stage seed); such a file is refused by
+    its header, not read as a fit whose config never equals a study's."""
+    from sparc._io import write_checked
+    from sparc.pipeline import FITTED_VERSION
+
+    payload = fitted.save(tmp_path / "now.sparc").read_bytes().partition(b"\n")[2]
+    path = write_checked(tmp_path / "old.sparc", "fitted", 2, payload)
+    with pytest.raises(FileFormatError, match=re.escape(f"{path} has fitted format version 2; this SPARC reads "
+                                                        f"version {FITTED_VERSION}")):
+        FittedSPARC.load(path)
+    assert FITTED_VERSION == 3 and FittedSPARC.load(tmp_path / "now.sparc").config == fitted.config
+
+
+def test_the_fit_config_holds_one_seed(fitted):
+    """``fit.seed`` is the run's only seed: the recipe holds none, and the stored config is the one given."""
+    assert "seed" not in fitted.config.to_dict()["train"] and fitted.config == SMALL
+    with pytest.raises(TypeError, match="seed"):
+        TrainConfig(epochs=2, seed=1)
 
 
 def test_load_refuses_a_checksummed_file_that_holds_no_fit(fitted, tmp_path):

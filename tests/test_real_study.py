@@ -1,4 +1,3 @@
-import argparse
 import json
 import math
 import re
@@ -9,7 +8,7 @@ import pytest
 from sparc import recorded
 from sparc.errors import ConfigError
 from sparc.studies import real as real_study
-from sparc.studies.real import RealStudyConfig, aci_misses, add_parser, clustered_interval, paired_bootstrap, run
+from sparc.studies.real import RealStudyConfig, aci_misses, clustered_interval, paired_bootstrap, run
 from test_recorded import synthetic_citr, synthetic_ethucy
 
 
@@ -148,21 +147,17 @@ def test_config_defaults_and_replace(tmp_path):
     assert RealStudyConfig(data=(("ethucy", tmp_path),)).steps == (1, 3, 5)
     with pytest.raises(ConfigError, match=re.escape("unknown RealStudyConfig keys ['hstory']")):
         cfg.replace(hstory=3)
-    assert real_study._SCENES == recorded.ETHUCY_SCENES
-    from sparc.coupled import GATE_RULES
-
-    assert real_study._GATE_RULES == GATE_RULES and cfg.gate_rule == "every_set" and cfg.step_draws == 20
+    assert cfg.scenes == recorded.ETHUCY_SCENES and cfg.gate_rule == "every_set" and cfg.step_draws == 20
 
 
 def test_cli(tmp_path, capsys):
-    parser = argparse.ArgumentParser(prog="sparc")
-    study = parser.add_subparsers(dest="command").add_parser("study").add_subparsers(dest="study", required=True)
-    add_parser(study)
+    from sparc.cli import _handler, _parser
+
     root = synthetic_ethucy(tmp_path / "data")
-    args = parser.parse_args(["study", "real", "--data", str(root), "--format", "ethucy", "--out", str(tmp_path / "o"),
+    args = _parser().parse_args(["study", "real", "--data", str(root), "--format", "ethucy", "--out", str(tmp_path / "o"),
                               "--scenes", "eth", "--history", "3", "--epochs", "1", "--horizons", "0.4",
                               "--predictors", "constant_velocity", "--no-figures"])
-    assert args.handler(args) == 0
+    assert _handler(args)(args) == 0
     assert "results written to" in capsys.readouterr().out and (tmp_path / "o" / "real_table.md").exists()
     for argv, message in ((["--data", str(tmp_path / "none"), "--format", "citr", "--quiet"],
                            f"CITR/DUT data folder not found: {tmp_path / 'none'}"),

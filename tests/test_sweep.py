@@ -1,4 +1,3 @@
-import argparse
 import dataclasses
 import json
 import os
@@ -16,9 +15,9 @@ from sparc._io import sources_digest, write_results
 from sparc.errors import ConfigError
 from sparc.execution import dask_executor
 from sparc.studies.paper import PaperStudyConfig
-from sparc.studies.sweep import SweepConfig, add_parser, expand, load, main_from_args, run_sweep
+from sparc.studies.sweep import SweepConfig, expand, load, main_from_args, run_sweep
 
-TINY_BASE = {"train_trajectories": 40, "val_trajectories": 10, "cal_trajectories": 40, "train": {"epochs": 1},
+TINY_BASE = {"fit": {"train_trajectories": 40, "val_trajectories": 10, "cal_trajectories": 40, "train": {"epochs": 1}},
              "episodes": 300, "shard_size": 100, "alphas": [0.2], "alpha_sweep": [0.2]}
 TINY = {"sweep": {"master_seed": 7, "repeats": 2}, "base": TINY_BASE, "grid": {"gamma": [0.5, 2.0]}}
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "sweeps"
@@ -28,11 +27,13 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples" / "sweeps"
     ({"sweeps": {}}, "unknown table [sweeps] in the sweep file; allowed: [sweep], [base], [grid]"),
     ({"sweep": {"master-seed": 1}},
      "unknown key 'master-seed' in [sweep]; allowed: figures, master_seed, plot_x, preset, repeats, seeds"),
-    ({"base": {"train": {"epoch": 2}}}, "unknown key 'train.epoch' in [base]; allowed: train.batch_size, "
-     "train.epochs, train.hidden, train.lr, train.lr_gamma, train.lr_step_epochs"),
-    ({"base": {"seed": 3}}, "'seed' cannot be set in [base]: it is set by [sweep] master_seed or seeds"),
-    ({"grid": {"train.seed": [1, 2]}}, "'train.seed' cannot be set in [grid]: it is set by the run's seed"),
-    ({"base": {"train": 3}}, "[base] train must be a table of train.* keys; got 3"),
+    ({"base": {"fit": {"train": {"epoch": 2}}}}, "unknown key 'fit.train.epoch' in [base]; allowed: "
+     "fit.train.batch_size, fit.train.epochs, fit.train.hidden, fit.train.lr, fit.train.lr_gamma, "
+     "fit.train.lr_step_epochs"),
+    ({"base": {"fit": {"seed": 3}}}, "'fit.seed' cannot be set in [base]: it is set by [sweep] master_seed or seeds"),
+    ({"grid": {"fit": {"train": {"seed": [1, 2]}}}},
+     "unknown key 'fit.train.seed' in [grid]; allowed: fit.train.batch_size"),
+    ({"base": {"fit": {"train": 3}}}, "[base] fit.train must be a table of fit.train.* keys; got 3"),
     ({"grid": {"gamma": 0.5}}, "[grid] gamma must be a non-empty list of values; got 0.5"),
     ({"grid": {"gamma": [1.0, "high"]}}, "[grid] gamma[1] must be a number; got 'high'"),
     ({"grid": {"episodes": [100, 2.5]}}, "[grid] episodes[1] must be an integer; got 2.5"),
@@ -58,11 +59,32 @@ def test_unknown_key_lists_the_allowed_ones():
     config = PaperStudyConfig.default()
     allowed = sorted(f.name + ".*" if dataclasses.is_dataclass(getattr(config, f.name)) else f.name
                      for f in dataclasses.fields(config)
-                     if f.name not in ("seed", "figures", "progress") and getattr(config, f.name) is not None)
+                     if f.name not in ("figures", "progress") and getattr(config, f.name) is not None)
     msg = f"unknown key 'gama' in [grid]; allowed: {', '.join(allowed)}"
     with pytest.raises(ConfigError, match=re.escape(msg)):
         SweepConfig.from_dict({"grid": {"gama": [1.0]}})
-    assert "gamma, " in msg and "scenario.*" in msg and "train.*" in msg
+    assert "gamma, " in msg and "scenario.*" in msg and "fit.*" in msg and "seed" not in msg.replace("fit.*", "")
+    with pytest.raises(ConfigError, match=re.escape("unknown key 'fit.epochs' in [base]; allowed: "
+                                                    "fit.cal_trajectories, fit.history, fit.horizon, fit.train.*")):
+        SweepConfig.from_dict({"base": {"fit": {"epochs": 2}}})
+
+
+@pytest.mark.parametrize("old, new, value", [("cal_trajectories", "fit.cal_trajectories", 30),
+                                             ("train.epochs", "fit.train.epochs", 3), ("horizon", "fit.horizon", 2)])
+def test_old_flat_keys_are_read_as_their_new_names_with_a_warning(old, new, value):
+    with pytest.warns(FutureWarning, match=re.escape(f"[base] {old} is the old name of {new}; write {new}")):
+        config = SweepConfig.from_dict({"base": {old: value}})
+    assert config.base == SweepConfig.from_dict({"base": {"fit": _nested(new[4:], value)}}).base
+    with pytest.warns(FutureWarning, match=re.escape(f"[sweep] {old} is the old name of {new}")):
+        grid = SweepConfig.from_dict({"sweep": {"plot_x": old}, "grid": {old: [value, value + 1]}})
+    assert grid.plot_x == new and grid.grid == ((new, (value, value + 1)),)
+    with pytest.warns(FutureWarning), pytest.raises(ConfigError, match=re.escape("'fit.seed' cannot be set in [base]")):
+        SweepConfig.from_dict({"base": {"seed": 3}})
+
+
+def _nested(dotted: str, value) -> dict:
+    head, _, rest = dotted.partition(".")
+    return {head: _nested(rest, value) if rest else value}
 
 
 def test_unknown_scenario_key_lists_the_scenario_fields():
@@ -88,7 +110,7 @@ def test_bad_files(tmp_path):
 
 def test_expansion_order_seeds_and_types(tmp_path):
     path = tmp_path / "s.toml"
-    path.write_text('[sweep]\nmaster_seed = 3\n[base]\ntrain.epochs = 2\n[grid]\ngamma = [1, 2]\n'
+    path.write_text('[sweep]\nmaster_seed = 3\n[base]\nfit.train.epochs = 2\n[grid]\ngamma = [1, 2]\n'
                     '"scenario.crosswalk_width" = [3, 4, 5]\nalpha_sweep = [[0.1, 0.2], [0.3]]\n')
     specs = expand(load(path))
     assert len(specs) == 12 and [s.index for s in specs] == list(range(12))
@@ -96,13 +118,13 @@ def test_expansion_order_seeds_and_types(tmp_path):
         (1.0, 3.0), (1.0, 3.0), (1.0, 4.0), (1.0, 4.0)]
     assert specs[1].params["alpha_sweep"] == (0.3,) and specs[1].config.alpha_sweep == (0.3,)
     assert specs[-1].config.gamma == 2.0 and specs[-1].config.scenario.crosswalk_width == 5.0
-    assert all(s.config.train.epochs == 2 and not s.config.figures for s in specs)
+    assert all(s.config.fit.train.epochs == 2 and not s.config.figures for s in specs)
     spawned = [int(s.generate_state(1)[0]) for s in np.random.SeedSequence(3).spawn(12)]
-    assert [s.seed for s in specs] == [s.config.seed for s in specs] == spawned
+    assert [s.seed for s in specs] == [s.config.fit.seed for s in specs] == spawned
     assert len({s.name for s in specs}) == 12
     assert specs[0].name.startswith("gamma=1_scenario.crosswalk_width=3_alpha_sweep=0.1+0.2-")
     # the same run has the same name whichever way the file spells it, with figures on or off
-    same = SweepConfig.from_dict({"sweep": {"master_seed": 3, "figures": True}, "base": {"train.epochs": 2},
+    same = SweepConfig.from_dict({"sweep": {"master_seed": 3, "figures": True}, "base": {"fit.train.epochs": 2},
                                   "grid": {"gamma": [1.0, 2.0], "scenario": {"crosswalk_width": [3.0, 4.0, 5.0]},
                                            "alpha_sweep": [[0.1, 0.2], [0.3]]}})
     assert [s.name for s in expand(same)] == [s.name for s in specs]
@@ -164,12 +186,14 @@ def test_cli(serial, tmp_path, capsys):
         "cal_trajectories = 40\ntrain.epochs = 1\nepisodes = 300\nshard_size = 100\nalphas = [0.2]\n"
         "alpha_sweep = [0.2]\n"
         "[grid]\ngamma = [0.5, 2.0]\n")
-    parser = argparse.ArgumentParser(prog="sparc")
-    add_parser(parser.add_subparsers(dest="command"))
-    args = parser.parse_args(["sweep", str(tmp_path / "tiny.toml"), "--out", str(out), "--workers", "1"])
-    assert main_from_args(args) == 0
-    assert "# Sweep: 4 runs" in capsys.readouterr().out
-    from sparc.cli import main
+    from sparc.cli import _handler, _parser, main
+
+    args = _parser().parse_args(["sweep", str(tmp_path / "tiny.toml"), "--out", str(out), "--workers", "1"])
+    assert _handler(args) is main_from_args
+    with pytest.warns(FutureWarning, match=re.escape("[base] cal_trajectories is the old name of fit.cal_")):
+        assert main_from_args(args) == 0
+    printed = capsys.readouterr().out
+    assert "# Sweep: 4 runs" in printed and "(0 runs ran, 4 were already done)" in printed  # the old keys' runs
 
     assert main(["sweep", str(tmp_path / "tiny.toml"), "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"]) == 2
     assert capsys.readouterr().err.startswith("sparc: error: --workers applies to local processes or a LocalCluster")

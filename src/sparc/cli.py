@@ -8,7 +8,6 @@ received, and exits with status 2.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import socket
@@ -39,17 +38,44 @@ class _UsageError(ValueError):
     pass
 
 
-def _common(p: argparse.ArgumentParser, out: str) -> None:
-    p.add_argument("--episodes", type=int, help="closed-loop episodes per controller")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
-    p.add_argument("--out", type=Path, default=Path(out), help=f"output directory (default {out})")
-    p.add_argument("--full", action="store_true", help="the paper's scale (1e6/1e5 samples, 50 epochs, 1e5 episodes)")
-    p.add_argument("--epochs", type=int, help="training epochs")
-    p.add_argument("--train-trajectories", type=int, help="training trajectories (100 samples each)")
-    p.add_argument("--no-figures", action="store_true", help="skip the figures and the GIF")
-    p.add_argument("--quiet", action="store_true", help="no progress bars or log lines")
-    p.add_argument("--workers", type=int, help="local worker processes for the simulations (default: all CPUs)")
-    p.add_argument("--threads", type=int, help="PyTorch threads of the main process, for training (default: PyTorch's)")
+#: The options several commands take, each declared once: dest -> (flag, argparse keywords).
+_SHARED = {
+    "episodes": ("--episodes", dict(type=int, help="closed-loop episodes per controller (default: the preset's)")),
+    "seed": ("--seed", dict(type=int, default=0, help="the run's one seed; every stage's seed derives from it "
+                                                         "(default 0)")),
+    "full": ("--full", dict(action="store_true", help="the paper's scale (1e6/1e5 samples, 50 epochs, 1e5 episodes)")),
+    "workers": ("--workers", dict(type=int, help="local worker processes for the simulations (default: all CPUs)")),
+    "threads": ("--threads", dict(type=int, help="PyTorch threads of the main process, for training "
+                                                   "(default: PyTorch's)")),
+    "no_figures": ("--no-figures", dict(action="store_true", help="skip the figures")),
+    "quiet": ("--quiet", dict(action="store_true", help="no progress bars, log lines or result table")),
+}
+#: The crosswalk studies' options and the config key (:class:`sparc.studies.paper.PaperStudyConfig`)
+#: each sets when given.
+_CONFIG_KEYS = {"seed": "fit.seed", "episodes": "episodes", "train_trajectories": "fit.train_trajectories",
+                "epochs": "fit.train.epochs", "horizon": "fit.horizon", "open_loop_episodes": "open_loop_episodes"}
+
+
+def _shared(p: argparse.ArgumentParser, *names: str, out: str | None) -> argparse.ArgumentParser:
+    """Add the shared options ``names`` (:data:`_SHARED`) and ``--out`` (default ``out``; None: the sweep's)."""
+    for name in names:
+        flag, keywords = _SHARED[name]
+        p.add_argument(flag, **keywords)
+    if out is None:
+        p.add_argument("--out", type=Path, help="output directory (default: sweep-results/<sweep file stem>)")
+    else:
+        p.add_argument("--out", type=Path, default=Path(out), help=f"output directory (default {out})")
+    return p
+
+
+def _crosswalk(p: argparse.ArgumentParser, out: str, *, fit: bool = True) -> argparse.ArgumentParser:
+    """The options of the crosswalk studies (``reproduce``, ``evaluate``, ``study pedestrians`` and
+    ``vehicle2d``, ``benchmark authors``); ``fit``: also those of the fit (not for ``evaluate``,
+    which takes its fit's)."""
+    _shared(p, "episodes", *(("seed",) if fit else ()), "full", "workers", "threads", "no_figures", "quiet", out=out)
+    if fit:
+        p.add_argument("--epochs", type=int, help="training epochs")
+        p.add_argument("--train-trajectories", type=int, help="training trajectories (100 samples each)")
     p.add_argument("--closed-loop", action="store_true",
                    help="calibrate the calibrated controllers in closed loop (sparc.closed_loop: rollouts of the "
                         "deployed controller until the radius settles, then certified on fresh ones; the authors' "
@@ -61,37 +87,86 @@ def _common(p: argparse.ArgumentParser, out: str) -> None:
                         "pooled event")
     p.add_argument("--robust", action="store_true", help="closed loop: deploy the robust radius at every iteration")
     p.add_argument("--open-loop-episodes", type=int,
-                   help="episodes on which each calibrated row's open-loop coverage is measured (0: none; default 5000)")
+                   help="episodes on which each calibrated row's open-loop coverage is measured (0: none; "
+                        "default 5000)")
+    return p
 
 
 def _parser() -> argparse.ArgumentParser:
-    from sparc.studies import alarm, guarantees, sweep
-    from sparc.studies import real as real_study
+    """Every command and its options. Imports no PyTorch: the handlers (``module:function``) are
+    imported when a command runs."""
+    from sparc.recorded import ETHUCY_SCENES
+    from sparc.studies import alarm, real
 
     parser = _Parser(prog="sparc", description="Prediction-based safe control with conformal regions.")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
     sub = parser.add_subparsers(dest="command")
     rep = sub.add_parser("reproduce", help="collect, train, calibrate and evaluate the paper's crosswalk study")
-    _common(rep, "sparc-results")
-    rep.set_defaults(handler=_reproduce)
-    ev = sub.add_parser("evaluate", help="evaluate every controller with a saved fit (no training)")
-    _common(ev, "sparc-results")
+    _crosswalk(rep, "sparc-results").set_defaults(handler="sparc.cli:_reproduce")
+    ev = sub.add_parser("evaluate", help="evaluate every controller with a saved fit (no training; its seed and "
+                                         "sizes are the fit's)")
+    _crosswalk(ev, "sparc-results", fit=False).set_defaults(handler="sparc.cli:_reproduce")
     ev.add_argument("--fitted", type=Path, required=True, help="a fit saved by reproduce (OUT/fitted.sparc)")
-    ev.set_defaults(handler=_reproduce)
-    studies = sub.add_parser("study", help="studies beyond the paper's Table I").add_subparsers(dest="study", required=True)
+    studies = sub.add_parser("study", help="studies beyond the paper's Table I").add_subparsers(dest="study",
+                                                                                               required=True)
     peds = studies.add_parser("pedestrians", help="the crosswalk with N pedestrians, for each N in --counts")
-    _common(peds, "sparc-pedestrians")
+    _crosswalk(peds, "sparc-pedestrians").set_defaults(handler="sparc.cli:_pedestrians")
     peds.add_argument("--counts", default="1,3,9", help="comma-separated pedestrian counts (default 1,3,9)")
-    peds.set_defaults(handler=_pedestrians)
-    veh = studies.add_parser("vehicle2d", help="a vehicle that cannot stop instantly: high-order CBF, multi-step regions")
-    _common(veh, "sparc-vehicle2d")
-    veh.set_defaults(handler=_reproduce, preset="vehicle2d")
-    real_study.add_parser(studies)
-    guarantees.add_parser(studies)
-    alarm.add_parser(studies)
+    veh = studies.add_parser("vehicle2d",
+                             help="a vehicle that cannot stop instantly: high-order CBF, multi-step regions")
+    _crosswalk(veh, "sparc-vehicle2d").set_defaults(handler="sparc.cli:_reproduce", preset="vehicle2d")
+
+    p = studies.add_parser("real", help="forecasting errors and conformal coverage on recorded pedestrians",
+                           description="Fit constant velocity, a Kalman filter, the vehicle-free and the coupled "
+                                       "predictor on recorded pedestrians; measure errors and split-conformal and "
+                                       "adaptive coverage on held-out clips.")
+    _shared(p, "seed", "threads", "no_figures", "quiet", out="sparc-real-results")
+    p.add_argument("--data", nargs="+", default=[], help="data sets FORMAT:PATH (or PATH with --format)")
+    p.add_argument("--format", choices=real.FORMATS, help="format of --data paths given without FORMAT:")
+    p.add_argument("--train-data", nargs="+", default=[], help="transfer: train and calibrate on FORMAT:PATH ...")
+    p.add_argument("--test-data", nargs="+", default=[], help="transfer: test on FORMAT:PATH ...")
+    p.add_argument("--protocols", nargs="+", choices=real.PROTOCOLS, help="default: clips scenario (scene for ethucy)")
+    p.add_argument("--predictors", nargs="+", choices=real.PREDICTORS, default=list(real.DEFAULT_PREDICTORS))
+    p.add_argument("--dt", type=float, help="time step in s (default: 0.1 citr/dut, 0.4 ethucy)")
+    p.add_argument("--horizons", type=float, nargs="+", help="horizons in s (default: one step, 0.4, 1.0, 2.0)")
+    p.add_argument("--history", type=int, default=8, help="history length H in steps (default 8)")
+    p.add_argument("--alphas", type=float, nargs="+", default=[0.05, 0.10, 0.20], help="miscoverage levels")
+    p.add_argument("--folds", type=int, default=5, help="leave-clips-out folds (default 5)")
+    p.add_argument("--epochs", type=int, default=60, help="most training epochs (default 60, early stopping)")
+    p.add_argument("--scenes", nargs="+", choices=ETHUCY_SCENES, default=list(ETHUCY_SCENES), help="ethucy test scenes")
+    p.set_defaults(handler="sparc.studies.real:main_from_args")
+
+    p = studies.add_parser("guarantees", help="every baseline and calibration variant against its guarantee",
+                           description="Train SPARC's joint predictor and a decoupled one, calibrate per-episode, "
+                                       "per-step, recalibrated and adaptive variants, and measure collision rate, "
+                                       "coverage, region size and vehicle progress on the same episodes.")
+    _shared(p, "episodes", "seed", "full", "workers", "threads", "no_figures", "quiet", out="sparc-guarantees")
+    p.set_defaults(handler="sparc.studies.guarantees:main_from_args")
+
+    p = studies.add_parser("alarm", help="the conformal test martingale's false alarms and detection delay",
+                           description="The online alarm measured: false alarms on exchangeable episodes, detection "
+                                       "delay under closed-loop shift.")
+    _shared(p, "seed", "workers", "quiet", out="sparc-alarm")
+    p.add_argument("--fitted", type=Path, required=True,
+                   help="a multi-step fit (horizon > 1), e.g. OUT/authors_N/fitted.sparc of `sparc benchmark authors`")
+    p.add_argument("--scenario", choices=tuple(alarm.SCENARIOS),
+                   help="the shipped scenario to deploy in, at its defaults (default: the one the fit was made for)")
+    p.add_argument("--pedestrians", type=int, help="pedestrians of the deployment scenario (default: its own)")
+    p.add_argument("--pedestrian-model", choices=("paper", "released"),
+                   help="with --scenario authors: its social-force pedestrians (default paper)")
+    p.add_argument("--allow-shift", action="store_true",
+                   help="deploy a fit made for another scenario (the null pool is still drawn as its data were)")
+    p.add_argument("--alpha", type=float, default=0.15, help="alpha of the deployed regions (default 0.15)")
+    p.add_argument("--reference", type=int, default=1000, help="reference (calibration) episodes (default 1000)")
+    p.add_argument("--stream", type=int, default=1000, help="null stream episodes per run (default 1000)")
+    p.add_argument("--shift", type=int, default=2000, help="closed-loop episodes in the shifted pool (default 2000)")
+    p.add_argument("--runs", type=int, default=100, help="orderings (default 100)")
+    p.add_argument("--delta", type=float, default=0.01, help="false-alarm bound (alarm at 1/delta; default 0.01)")
+    p.set_defaults(handler="sparc.studies.alarm:main_from_args")
+
     bench = sub.add_parser("benchmark", help="published benchmarks").add_subparsers(dest="benchmark", required=True)
     authors = bench.add_parser("authors", help="the SPARC authors' released benchmark (social-force pedestrians)")
-    _common(authors, "sparc-authors")
+    _crosswalk(authors, "sparc-authors").set_defaults(handler="sparc.cli:_authors")
     authors.add_argument("--pedestrians", default="1,3,5,7,9", help="comma-separated counts (default 1,3,5,7,9)")
     authors.add_argument("--horizon", type=int, default=15,
                          help="steps of the multi-step regions of the path filter (default 15)")
@@ -106,29 +181,35 @@ def _parser() -> argparse.ArgumentParser:
     authors.add_argument("--controllers", help="comma-separated controller families (default: "
                          "reference,vanilla,cbf:paper,path:horizon_agent,path:none; see sparc.studies.paper."
                          "CONTROLLER_FAMILIES)")
-    authors.set_defaults(handler=_authors)
-    sweep.add_parser(sub).set_defaults(handler=sweep.main_from_args)
+
+    p = sub.add_parser("sweep", help="run a grid of studies from a TOML sweep file, locally or on Dask")
+    p.add_argument("config", type=Path, help="sweep file (TOML; see docs/sweeps.md)")
+    _shared(p, "workers", "quiet", out=None)
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS (tcp://host:8786)")
+    where.add_argument("--cluster", choices=["local"], help="run on a new Dask LocalCluster (of --workers processes)")
+    p.set_defaults(handler="sparc.studies.sweep:main_from_args")
     return parser
 
 
-def _config(args):
-    from sparc.studies.paper import PaperStudyConfig
+def _handler(args):
+    """The function ``args.handler`` names (``module:function``), imported now."""
+    import importlib
 
-    preset = getattr(args, "preset", None)
-    if preset == "vehicle2d":
-        base = PaperStudyConfig.vehicle2d(**(PaperStudyConfig.scale() if args.full else {}))
-    else:
-        base = PaperStudyConfig.full() if args.full else PaperStudyConfig.default()
-    changes = {"seed": args.seed, "figures": not args.no_figures, "progress": not args.quiet}
-    if args.episodes is not None:
-        changes["episodes"] = args.episodes
-    if args.train_trajectories is not None:
-        changes["train_trajectories"] = args.train_trajectories
-    if args.epochs is not None:
-        changes["train"] = dataclasses.replace(base.train, epochs=args.epochs)
-    if args.open_loop_episodes is not None:
-        changes["open_loop_episodes"] = args.open_loop_episodes
-    config = base.replace(**changes)
+    module, _, name = args.handler.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _config(args):
+    """The crosswalk study's config of ``args``: the preset (``--full``: at :data:`FULL_SCALE`) with
+    each given option at its key (:data:`_CONFIG_KEYS`)."""
+    from sparc.studies.paper import FULL_SCALE, PaperStudyConfig
+
+    preset = PaperStudyConfig.vehicle2d if getattr(args, "preset", None) == "vehicle2d" else PaperStudyConfig.default
+    changes = {**(FULL_SCALE if args.full else {}), "figures": not args.no_figures, "progress": not args.quiet}
+    changes.update({key: getattr(args, dest) for dest, key in _CONFIG_KEYS.items()
+                    if getattr(args, dest, None) is not None})
+    config = preset(**changes)
     if args.closed_loop or any(_given(args, name) for name in _CLOSED_LOOP_OPTIONS):
         config = config.replace(closed_loop=_closed_loop(args, config))
     return config
@@ -139,7 +220,7 @@ def _closed_loop(args, config):
     from sparc.studies.paper import authors_closed_loop
 
     base = authors_closed_loop(config)
-    n = config.cal_trajectories if args.closed_loop_trajectories is None else args.closed_loop_trajectories
+    n = config.fit.cal_trajectories if args.closed_loop_trajectories is None else args.closed_loop_trajectories
     weighting = args.closed_loop_weighting or ("length" if getattr(args, "benchmark", None) == "authors" else "episode")
     return ClosedLoopConfig(trajectories=n, certify_trajectories=2 * n, weighting=weighting, robust=args.robust,
                             seed=base.seed)
@@ -339,7 +420,7 @@ def _authors(args) -> int:
 
     counts, alphas = _counts(args.pedestrians, "--pedestrians"), _alphas(args.alphas)
     controllers = experiments.AUTHORS_CONTROLLERS if args.controllers is None else tuple(args.controllers.split(","))
-    config = _config(args).replace(alpha_sweep=(), alphas=alphas, horizon=args.horizon, controllers=controllers,
+    config = _config(args).replace(alpha_sweep=(), alphas=alphas, controllers=controllers,
                                    scenario=AuthorsScenario(pedestrian_model=args.pedestrian_model))
     if config.closed_loop is not None:  # named options: the path-filter rows, as the default
         config = config.replace(closed_loop_families=("path:horizon_agent", "path:horizon"))
@@ -371,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING if getattr(args, "quiet", False) else logging.INFO, format="%(message)s")
     try:
         check_args(args)
-        return args.handler(args)
+        return _handler(args)(args)
     except (ValueError, TypeError, FileNotFoundError, ImportError) as exc:
         print(f"sparc: error: {exc}", file=sys.stderr)
         return 2

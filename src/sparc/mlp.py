@@ -10,7 +10,7 @@ import torch
 from torch import nn
 
 from sparc._validation import as_array, check_positive_int
-from sparc.errors import ShapeError
+from sparc.errors import ConfigError, ShapeError
 
 __all__ = ["MLPPredictor", "TrainConfig", "TrainResult", "train_mlp"]
 
@@ -90,7 +90,9 @@ class MLPPredictor:
 
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
-    """The paper's training recipe: Adam(lr), MSE, StepLR halving every ``lr_step_epochs``."""
+    """The paper's training recipe: Adam(lr), MSE, StepLR halving every ``lr_step_epochs``.
+
+    No seed: :func:`train_mlp` takes it (:func:`sparc.pipeline.fit` gives its ``"train"`` stage seed)."""
 
     epochs: int = 50
     lr: float = 1e-3
@@ -98,14 +100,13 @@ class TrainConfig:
     lr_gamma: float = 0.5
     batch_size: int = 4096
     hidden: tuple[int, ...] = (64, 64)
-    seed: int = 0
 
     def __post_init__(self):
         check_positive_int(self.epochs, "TrainConfig.epochs")
         check_positive_int(self.batch_size, "TrainConfig.batch_size")
         check_positive_int(self.lr_step_epochs, "TrainConfig.lr_step_epochs")
         if not self.lr > 0:
-            raise ValueError(f"TrainConfig.lr must be > 0; got {self.lr!r}")
+            raise ConfigError(f"TrainConfig.lr must be > 0; got {self.lr!r}")
 
 
 @dataclass(frozen=True)
@@ -183,10 +184,12 @@ class _Backprop:
         return loss
 
 
-def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = TrainConfig(), *,
+def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = TrainConfig(), *, seed: int = 0,
               val_inputs: np.ndarray | None = None, val_targets: np.ndarray | None = None,
               progress: bool = False) -> tuple[MLPPredictor, TrainResult]:
-    """Train the paper's MLP on windows ``inputs: (S, H, F)`` and velocities ``targets: (S, N, 2)``."""
+    """Train the paper's MLP on windows ``inputs: (S, H, F)`` and velocities ``targets: (S, N, 2)``;
+    ``seed`` draws the initial weights and the mini-batches' order."""
+    seed = check_positive_int(seed, "seed", minimum=0)
     inputs = as_array(inputs, "inputs", ndim=3)
     targets = as_array(targets, "targets", ndim=3)
     if targets.shape[0] != inputs.shape[0] or targets.shape[2] != 2:
@@ -207,10 +210,10 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
         tv = _scaled(val_targets.reshape(len(val_targets), -1), t_mean, t_std)
 
     with torch.random.fork_rng():
-        torch.manual_seed(config.seed)
+        torch.manual_seed(seed)
         model.network = _MLP(history * features, config.hidden, 2 * targets.shape[1])
     net = model.network.train()
-    generator = torch.Generator().manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(seed)
     backprop = _Backprop(net, min(config.batch_size, samples))
     val_buffers = backprop.buffers(len(xv)) if has_val else None  # reused by every epoch's validation
     optim = torch.optim.Adam(net.parameters(), lr=config.lr)

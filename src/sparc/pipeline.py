@@ -54,6 +54,7 @@ __all__ = [
     "FittedSPARC",
     "POOLED",
     "calibrate",
+    "collect_data",
     "collect_splits",
     "filter_key",
     "fit",
@@ -64,7 +65,7 @@ __all__ = [
 
 log = logging.getLogger("sparc")
 
-FITTED_VERSION = 2
+FITTED_VERSION = 3  # 3: FitConfig.train holds no seed (the trainer takes fit.seed's "train" stage seed)
 #: the name, in a fit, of the length-weighted ``"horizon_agent"`` calibration (the pooled (step,
 #: agent) event; :class:`sparc.conformal.HorizonCalibrator` ``weighting="length"``)
 POOLED = "horizon_pooled"
@@ -84,7 +85,8 @@ class FitConfig:
     """Sizes (whole trajectories) and settings of :func:`fit`.
 
     ``history``: joint states per window (``H``); ``horizon``: steps ahead predicted and
-    calibrated (``k``; ``k > 1`` adds the multi-step scores of :class:`HorizonCalibrator`).
+    calibrated (``k``; ``k > 1`` adds the multi-step scores of :class:`HorizonCalibrator`);
+    ``seed``: the run's one seed, split into every stage's (:func:`stage_seeds`).
     """
 
     train_trajectories: int = 2_000
@@ -279,14 +281,24 @@ def _stored_recalibration(item: dict, calibrators: dict) -> RecalibrationResult:
                                 for c in r["checks"]], certificate, r["seconds"], r["deployment"])
 
 
-def collect_splits(scenario: Scenario, config: FitConfig, *, collection: Scenario | None = None,
-                   executor=None, progress: bool = False) -> dict[str, TrajectoryDataset]:
-    """``config``'s training, validation and calibration sets of whole trajectories, rolled out in
-    ``collection`` (default ``scenario``) under the reference control (seeds: :func:`stage_seeds`)."""
-    seeds, total = stage_seeds(config.seed), sum(config.sizes.values())
+def collect_data(scenario: Scenario, config: FitConfig, *, collection: Scenario | None = None, executor=None,
+                 progress: bool = False) -> TrajectoryDataset:
+    """The collect stage: the ``sum(config.sizes.values())`` whole trajectories of a fit, rolled out
+    in ``collection`` (default ``scenario``) under the reference control (seed: :func:`stage_seeds`)."""
+    total = sum(config.sizes.values())
     log.info("collecting %d joint trajectories", total)
-    data = collect(collection or scenario, total, seed=seeds["collect"], progress=progress, executor=executor)
-    return data.split(config.sizes, seed=seeds["split"])
+    return collect(collection or scenario, total, seed=stage_seeds(config.seed)["collect"], progress=progress,
+                   executor=executor)
+
+
+def collect_splits(scenario: Scenario | None, config: FitConfig, *, collection: Scenario | None = None,
+                   data: TrajectoryDataset | None = None, executor=None,
+                   progress: bool = False) -> dict[str, TrajectoryDataset]:
+    """``config``'s training, validation and calibration sets of whole trajectories, split by
+    trajectory (seed: :func:`stage_seeds`) from ``data``, by default :func:`collect_data`'s."""
+    if data is None:
+        data = collect_data(scenario, config, collection=collection, executor=executor, progress=progress)
+    return data.split(config.sizes, seed=stage_seeds(config.seed)["split"])
 
 
 def training_samples(part: TrajectoryDataset, history: int, horizon: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -350,10 +362,7 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
                           f"{len(deploy)} controllers to deploy)")
     seeds, timings = stage_seeds(config.seed), {}
     start = time.perf_counter()
-    if data is None:
-        parts = collect_splits(scenario, config, collection=collection, executor=executor, progress=progress)
-    else:
-        parts = data.split(config.sizes, seed=seeds["split"])
+    parts = collect_splits(scenario, config, collection=collection, data=data, executor=executor, progress=progress)
     dt = parts["train"].dt
     if scenario is not None and scenario.dt != dt:
         raise ConfigError(f"the data's dt={dt!r} s differs from the scenario's dt={scenario.dt!r} s")
@@ -363,8 +372,8 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
     x, y = training_samples(parts["train"], config.history, config.horizon)
     xv, yv = training_samples(parts["val"], config.history, config.horizon)
     log.info("training on %d samples for %d epochs", len(x), config.train.epochs)
-    base, training = train_mlp(x, y, dataclasses.replace(config.train, seed=seeds["train"]), val_inputs=xv,
-                               val_targets=yv, progress=progress)
+    base, training = train_mlp(x, y, config.train, seed=seeds["train"], val_inputs=xv, val_targets=yv,
+                               progress=progress)
     del x, y, xv, yv  # several GB with many agents and a long horizon
     predictor = base if config.horizon == 1 else HorizonPredictor(base, config.horizon)
     timings["train"] = time.perf_counter() - start

@@ -35,7 +35,7 @@ import argparse
 import dataclasses
 import logging
 import sys
-from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -48,12 +48,14 @@ from sparc.metrics import clopper_pearson
 from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario, CrosswalkScenario2D
 from sparc.models.vehicles import DoubleIntegrator2D
 from sparc.monitor import BETTINGS, EPISODE_STATISTICS, episode_scores, first_alarm
-from sparc.pipeline import FittedSPARC
 from sparc.safety import PathFilter, SafetyFilter
 from sparc.scenarios import Scenario
 from sparc.studies.tables import markdown
 
-__all__ = ["SCENARIOS", "STATISTICS", "default_filter", "recorded_scenario", "run", "add_parser", "main_from_args"]
+if TYPE_CHECKING:
+    from sparc.pipeline import FittedSPARC
+
+__all__ = ["SCENARIOS", "STATISTICS", "default_filter", "recorded_scenario", "run", "main_from_args"]
 
 log = logging.getLogger("sparc")
 
@@ -147,6 +149,8 @@ def run(fitted_path, *, scenario: Scenario | None = None, pedestrians: int | Non
     there. ``safety_filter``: the shifted stream's filter (default :func:`default_filter`). Every
     argument is checked before any simulation.
     """
+    from sparc.pipeline import FittedSPARC  # PyTorch: not at import, which building the CLI's parser does
+
     sizes = {name: check_positive_int(value, name) for name, value in
              (("reference", reference), ("stream", stream), ("shift", shift), ("runs", runs))}
     delta, alpha = check_alpha(delta, "delta"), check_alpha(alpha, "alpha")
@@ -237,33 +241,8 @@ def _table(doc: dict) -> str:
             + markdown(rows, cols) + "\n")
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``alarm`` command (``sparc study alarm ...``)."""
-    p = subparsers.add_parser("alarm", help="the conformal test martingale's false alarms and detection delay",
-                              description=__doc__.split("\n\n")[0])
-    p.add_argument("--fitted", type=Path, required=True,
-                   help="a multi-step fit (horizon > 1), e.g. OUT/authors_N/fitted.sparc of `sparc benchmark authors`")
-    p.add_argument("--scenario", choices=tuple(SCENARIOS),
-                   help="the shipped scenario to deploy in, at its defaults (default: the one the fit was made for)")
-    p.add_argument("--pedestrians", type=int, help="pedestrians of the deployment scenario (default: its own)")
-    p.add_argument("--pedestrian-model", choices=("paper", "released"),
-                   help="with --scenario authors: its social-force pedestrians (default paper)")
-    p.add_argument("--allow-shift", action="store_true",
-                   help="deploy a fit made for another scenario (the null pool is still drawn as its data were)")
-    p.add_argument("--alpha", type=float, default=0.15, help="alpha of the deployed regions (default 0.15)")
-    p.add_argument("--reference", type=int, default=1000, help="reference (calibration) episodes (default 1000)")
-    p.add_argument("--stream", type=int, default=1000, help="null stream episodes per run (default 1000)")
-    p.add_argument("--shift", type=int, default=2000, help="closed-loop episodes in the shifted pool (default 2000)")
-    p.add_argument("--runs", type=int, default=100, help="orderings (default 100)")
-    p.add_argument("--delta", type=float, default=0.01, help="false-alarm bound (alarm at 1/delta; default 0.01)")
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    p.add_argument("--out", type=Path, default=Path("sparc-alarm"), help="output directory")
-    p.add_argument("--workers", type=int, help="local worker processes for the simulations (default: all CPUs)")
-    p.set_defaults(handler=main_from_args)
-    return p
-
-
 def main_from_args(args: argparse.Namespace) -> int:
+    """``sparc study alarm`` (declared in :mod:`sparc.cli`): :func:`run` on parsed ``args``, then the table."""
     from sparc._io import atomic_write_text, write_json
     from sparc.execution import local_executor
 
@@ -282,5 +261,6 @@ def main_from_args(args: argparse.Namespace) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     write_json(args.out / "alarm.json", doc)
     atomic_write_text(args.out / "alarm.md", _table(doc))
-    sys.stdout.write(_table(doc))
+    if not args.quiet:
+        sys.stdout.write(_table(doc))
     return 0

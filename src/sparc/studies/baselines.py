@@ -79,7 +79,7 @@ class DecoupledPredictor:
         return self.base.predict(windows[:, :, VEHICLE_FEATURES:])
 
 
-def train_decoupled(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = TrainConfig(), *,
+def train_decoupled(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = TrainConfig(), *, seed: int = 0,
                     val_inputs: np.ndarray | None = None, val_targets: np.ndarray | None = None,
                     progress: bool = False) -> tuple[DecoupledPredictor, TrainResult]:
     """Train the paper's MLP on the agents' columns of joint windows ``inputs: (S, H, 4 + 2N)``.
@@ -91,7 +91,7 @@ def train_decoupled(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig
     if inputs.shape[2] <= VEHICLE_FEATURES:
         raise ShapeError(f"inputs must have shape (S, H, {VEHICLE_FEATURES} + 2N); got {inputs.shape}")
     val = None if val_inputs is None else as_array(val_inputs, "val_inputs", ndim=3)[:, :, VEHICLE_FEATURES:]
-    base, result = train_mlp(inputs[:, :, VEHICLE_FEATURES:], targets, config, val_inputs=val,
+    base, result = train_mlp(inputs[:, :, VEHICLE_FEATURES:], targets, config, seed=seed, val_inputs=val,
                              val_targets=val_targets, progress=progress)
     return DecoupledPredictor(base), result
 

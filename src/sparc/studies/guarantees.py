@@ -34,19 +34,28 @@ import numpy as np
 from sparc import __version__
 from sparc._io import atomic_write_text, jsonable, sources_digest, write_json
 from sparc._validation import check_alpha, check_positive, check_positive_int
-from sparc.closed_loop import recalibrate
+from sparc.closed_loop import ClosedLoopConfig
 from sparc.conformal import SCORES, ConformalCalibrator, coverage_floor
 from sparc.control import Controller, ReferenceController, SPARCController
 from sparc.data import residuals
 from sparc.errors import ConfigError
-from sparc.metrics import Z95, EpisodeSummary, clopper_pearson
-from sparc.mlp import train_mlp
+from sparc.metrics import Z95, ControllerMetrics, EpisodeSummary, clopper_pearson, summarise
 from sparc.models.pedestrians import CoupledGaussianPedestrian
 from sparc.models.scenarios import CrosswalkScenario
 from sparc.models.vehicles import RoadVehicle1D
-from sparc.pipeline import collect_splits, training_samples
 from sparc.monitor import OpenLoopMonitor
-from sparc.simulation import SimulationResult, shard_seeds, simulate
+from sparc.pipeline import (
+    FitConfig,
+    collect_data,
+    collect_splits,
+    fit,
+    recalibrate_closed_loop,
+    stage_seeds,
+    training_samples,
+)
+from sparc.safety import SafetyFilter
+from sparc.scenarios import Scenario
+from sparc.simulation import DEFAULT_SHARD_SIZE, SimulationResult, shard_seeds, simulate
 from sparc.studies.baselines import (
     ACIController,
     DecoupledController,
@@ -57,13 +66,14 @@ from sparc.studies.baselines import (
     reachable_set_coverage,
     train_decoupled,
 )
-from sparc.studies.paper import PaperStudyConfig
+from sparc.studies.configs import StudyConfig
+from sparc.studies.paper import FULL_SCALE
 from sparc.studies.tables import csv_text, interval, markdown, percent
 
 __all__ = ["SWEEP_ALPHAS", "SWEEP_VARIANTS", "GuaranteeStudyConfig", "GuaranteeRow", "GuaranteeStudyResult",
            "attribute_collisions", "clear_steps", "reference_speeds", "step_coverage", "NEAR_BINS",
-           "near_vehicle_coverage", "run", "write_report", "plot_calibration", "plot_coupling", "add_parser",
-           "main_from_args"]
+           "near_vehicle_coverage", "run", "write_report", "plot_calibration", "plot_coupling", "main_from_args",
+           "RECALIBRATION"]
 
 log = logging.getLogger("sparc")
 
@@ -73,91 +83,88 @@ SWEEP_VARIANTS = ("sparc_paper", "sparc_joint", "step_index_joint", "one_step_jo
                   "recalibrated_joint", "aci_joint")
 
 
+#: The closed-loop recalibration of the ``recalibrated_joint`` row: plain fixed-point iteration,
+#: stopped at a relative change of 1 %, at most 10 iterations (no certificate: the table is its check).
+RECALIBRATION = ClosedLoopConfig(trajectories=1_000, max_iterations=10, tol=0.01, update="plain")
+
+
 @dataclass(frozen=True, kw_only=True)
-class GuaranteeStudyConfig:
+class GuaranteeStudyConfig(StudyConfig):
     """Everything the guarantee study depends on.
 
-    ``paper`` holds the common fields (scenario, collection scenario, data sizes, training,
-    ``gamma``, ``episodes``, ``shard_size``, ``seed``, ``figures``, ``progress``), so the joint
-    predictor is the one ``sparc reproduce`` trains; one-step regions only (``horizon`` and
-    ``relative_degree`` 1), on episodes that run the whole horizon: the scenarios must be
-    crosswalks (:class:`CrosswalkScenario`) with the 1-D vehicle and the coupled Gaussian
-    pedestrian. Its ``alphas``,
-    ``alpha_sweep`` and ``record`` are not used: ``alpha`` is the table's level, ``sweep_alphas`` the calibration
-    plot's (on ``sweep_episodes``, default ``paper.episodes``). ``reach_sigmas``: ``k`` of the
-    reachable box ``v_max = max |phi| + k sigma``. ``aci_eta``: ACI's step size.
-    ``recalibration_*``: rollouts per iteration (default ``paper.cal_trajectories``), tolerance
-    on the relative change of the radius, iteration cap. ``clear_episodes``: episodes recorded per
-    controller to measure the time to clear the crosswalk. ``speed_bins``: bins of the
-    reference speed for the coupling plot.
+    ``scenario``, ``collection``, ``fit``, ``gamma``, ``episodes``, ``shard_size`` as in
+    :class:`sparc.studies.paper.PaperStudyConfig`, so the joint predictor is the one ``sparc
+    reproduce`` trains (``fit.seed`` is the run's one seed); one-step regions only
+    (``fit.horizon`` 1, a first-order barrier), on episodes that run the whole horizon: the
+    scenarios must be crosswalks (:class:`CrosswalkScenario`) with the 1-D vehicle and the
+    coupled Gaussian pedestrian. ``alpha``: the table's level; ``sweep_alphas``: the calibration
+    plot's (on ``sweep_episodes``, default ``episodes``). ``reach_sigmas``: ``k`` of the reachable
+    box ``v_max = max |phi| + k sigma``. ``aci_eta``: ACI's step size. ``recalibration``: the
+    closed-loop calibration of ``recalibrated_joint`` (:data:`RECALIBRATION`; its ``seed`` seeds its
+    rollouts, :meth:`ClosedLoopConfig.seeds`). ``clear_episodes``: episodes recorded per
+    controller to measure the time to clear the crosswalk. ``speed_bins``: bins of the reference
+    speed for the coupling plot.
     """
 
-    paper: PaperStudyConfig = field(default_factory=PaperStudyConfig)
+    scenario: Scenario = field(default_factory=CrosswalkScenario)
+    collection: Scenario | None = None
+    fit: FitConfig = field(default_factory=FitConfig)
+    gamma: float = 1.0
+    episodes: int = 20_000
+    shard_size: int = DEFAULT_SHARD_SIZE
+    figures: bool = True
+    progress: bool = False
     alpha: float = 0.15
     sweep_alphas: tuple[float, ...] = SWEEP_ALPHAS
     sweep_episodes: int | None = None
     reach_sigmas: float = 4.0
     aci_eta: float = 0.05
-    recalibration_trajectories: int | None = None
-    recalibration_tol: float = 0.01
-    recalibration_max_iterations: int = 10
+    recalibration: ClosedLoopConfig = RECALIBRATION
     clear_episodes: int = 5_000
     speed_bins: int = 6
 
     def __post_init__(self):
-        if not isinstance(self.paper, PaperStudyConfig):
-            raise ConfigError(f"GuaranteeStudyConfig.paper must be a PaperStudyConfig; got {type(self.paper).__name__}")
-        if self.paper.horizon != 1 or self.paper.relative_degree != 1:
-            raise ConfigError("the guarantee study compares one-step regions under a first-order barrier: "
-                              f"paper.horizon and paper.relative_degree must be 1; got {self.paper.horizon} and "
-                              f"{self.paper.relative_degree}")
+        if not isinstance(self.fit, FitConfig):
+            raise ConfigError(f"GuaranteeStudyConfig.fit must be a sparc.pipeline.FitConfig; got "
+                              f"{type(self.fit).__name__}")
+        if not isinstance(self.recalibration, ClosedLoopConfig):
+            raise ConfigError(f"GuaranteeStudyConfig.recalibration must be a sparc.closed_loop.ClosedLoopConfig; got "
+                              f"{type(self.recalibration).__name__}")
+        if self.fit.horizon != 1:
+            raise ConfigError("the guarantee study compares one-step regions: GuaranteeStudyConfig.fit.horizon must "
+                              f"be 1; got {self.fit.horizon}")
         for name in ("scenario", "collection"):
-            _check_crosswalk(getattr(self.paper, name), f"GuaranteeStudyConfig.paper.{name}")
+            _check_crosswalk(getattr(self, name), f"GuaranteeStudyConfig.{name}")
+        if not self.gamma > 0:
+            raise ConfigError(f"GuaranteeStudyConfig.gamma must be > 0; got {self.gamma!r}")
         check_alpha(self.alpha, "GuaranteeStudyConfig.alpha")
         object.__setattr__(self, "sweep_alphas", tuple(self.sweep_alphas))
         for a in self.sweep_alphas:
             check_alpha(a, "GuaranteeStudyConfig.sweep_alphas entry")
-        for name in ("sweep_episodes", "recalibration_trajectories"):
-            if getattr(self, name) is not None:
-                check_positive_int(getattr(self, name), f"GuaranteeStudyConfig.{name}")
+        for name in ("episodes", "shard_size"):
+            check_positive_int(getattr(self, name), f"GuaranteeStudyConfig.{name}")
+        if self.sweep_episodes is not None:
+            check_positive_int(self.sweep_episodes, "GuaranteeStudyConfig.sweep_episodes")
         check_positive(self.reach_sigmas, "GuaranteeStudyConfig.reach_sigmas", allow_zero=True)
         check_positive(self.aci_eta, "GuaranteeStudyConfig.aci_eta")
-        check_positive(self.recalibration_tol, "GuaranteeStudyConfig.recalibration_tol")
-        check_positive_int(self.recalibration_max_iterations, "GuaranteeStudyConfig.recalibration_max_iterations")
         check_positive_int(self.clear_episodes, "GuaranteeStudyConfig.clear_episodes", minimum=0)
         check_positive_int(self.speed_bins, "GuaranteeStudyConfig.speed_bins")
 
     @classmethod
-    def _build(cls, paper: PaperStudyConfig, overrides: dict) -> "GuaranteeStudyConfig":
-        own = {f.name for f in dataclasses.fields(cls)} - {"paper"}
-        mine = {k: v for k, v in overrides.items() if k in own}
-        rest = {k: v for k, v in overrides.items() if k not in own}
-        return cls(paper=overrides.get("paper", paper).replace(**{k: v for k, v in rest.items() if k != "paper"}),
-                   **mine)
+    def full(cls, **changes) -> "GuaranteeStudyConfig":
+        """The paper's data sizes, 50 epochs, 1e5 episodes (:data:`sparc.studies.paper.FULL_SCALE`), with
+        ``changes``."""
+        return cls._preset(FULL_SCALE, changes=changes)
 
-    @classmethod
-    def default(cls, **overrides) -> "GuaranteeStudyConfig":
-        """``PaperStudyConfig.default()`` underneath (2e4 episodes); keys of either config are accepted."""
-        return cls._build(PaperStudyConfig.default(), overrides)
-
-    @classmethod
-    def full(cls, **overrides) -> "GuaranteeStudyConfig":
-        """``PaperStudyConfig.full()`` underneath: the paper's data sizes, 50 epochs, 1e5 episodes."""
-        return cls._build(PaperStudyConfig.full(), overrides)
-
-    def replace(self, **changes) -> "GuaranteeStudyConfig":
-        """A copy with ``changes`` (own keys, ``paper``, or keys of ``paper``); unknown keys are rejected."""
-        return type(self)._build(self.paper, {**{f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                                                 if f.name != "paper"}, **changes})
-
-    def to_dict(self) -> dict:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "paper"}
-        return jsonable({"paper": self.paper.to_dict(), **d})
+    def safety_filter(self) -> SafetyFilter:
+        """The first-order CBF-QP filter of the scenario, class-K gain ``gamma``."""
+        return SafetyFilter(system=self.scenario.system, d_safe=self.scenario.d_safe, gamma=self.gamma)
 
     def seeds(self) -> dict[str, int]:
-        """The paper study's stage seeds plus this study's own (one-step draws, recalibration rollouts)."""
-        own = np.random.SeedSequence([self.paper.seed, 4]).generate_state(2)
-        return {**self.paper.seeds(), "one_step": int(own[0]), "recalibrate": int(own[1])}
+        """Every stage's seed from the run's one seed ``fit.seed``: the fit's
+        (:func:`sparc.pipeline.stage_seeds`) and this study's one-step draws."""
+        own = np.random.SeedSequence([self.fit.seed, 4]).generate_state(2)
+        return {**stage_seeds(self.fit.seed), "one_step": int(own[0])}
 
 
 def _check_crosswalk(scenario, name: str) -> None:
@@ -288,48 +295,38 @@ def _spread_floor(n: int, alpha: float, union: bool) -> float:
 
 @dataclass(frozen=True)
 class GuaranteeRow:
-    """One controller (or monitor) at one alpha, with the guarantee it should meet.
+    """One controller (or monitor) at one alpha: its metrics and the guarantee it should meet.
 
-    ``event``: which coverage the guarantee bounds (``"episode"``: every step of an episode;
-    ``"step"``: a step; ``None``: no guarantee), ``bound`` its level. ``cleared``: fraction of the
-    recorded episodes whose vehicle passed the crosswalk's far edge within the horizon;
-    ``clear_time_s``: mean time to do so over the recorded episodes the reference controller
-    clears, an episode that does not clear counting as the horizon (a restricted mean).
-    ``collisions_*``: :func:`attribute_collisions`.
+    ``metrics``: :func:`sparc.metrics.summarise` of the run. ``guarantee_event``: which coverage
+    the guarantee bounds (``"episode"``: every step of an episode; ``"step"``: a step; ``None``:
+    no guarantee), ``bound`` its level, ``verdict`` the comparison; ``coverage_step_ci95``: the
+    step coverage's interval clustered by episode (:func:`step_coverage`). ``finite_region_area``:
+    mean box area over the episodes whose regions stayed finite (``infinite_region_episodes``
+    the others). ``cleared``: fraction of the recorded episodes whose vehicle passed the
+    crosswalk's far edge within the horizon; ``clear_time_s``: mean time to do so over the
+    recorded episodes the reference controller clears, an episode that does not clear counting
+    as the horizon (a restricted mean). ``collision_causes``: :func:`attribute_collisions`.
+    :meth:`to_dict` gives the metrics' keys beside these.
     """
 
     variant: str
     loop: str
-    name: str
-    score: str | None
-    alpha: float | None
+    metrics: ControllerMetrics
     guarantee: str
-    event: str | None
+    guarantee_event: str | None
     bound: float | None
     verdict: str | None
-    episodes: int
-    collisions: int
-    collision_rate: float
-    collision_ci95: tuple[float, float]
-    coverage_step: float | None
     coverage_step_ci95: tuple[float, float] | None
-    coverage_episode: float | None
-    coverage_episode_ci95: tuple[float, float] | None
-    mean_region_area: float | None
+    finite_region_area: float | None
     infinite_region_episodes: int
-    mean_speed: float
     cleared: float | None
     clear_time_s: float | None
-    infeasible_steps: int
     infeasible_step_rate: float
-    collisions_outside_region: int | None
-    collisions_infeasible: int
-    collisions_infeasible_at_rest: int
-    collisions_stopped: int
-    collisions_other: int
+    collision_causes: dict
 
     def to_dict(self) -> dict:
-        return jsonable(dataclasses.asdict(self))
+        own = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "metrics"}
+        return jsonable({**self.metrics.to_dict(), **own})
 
 
 @dataclass(frozen=True)
@@ -346,7 +343,7 @@ class _Variant:
 def _verdict(v: _Variant, alpha, cov: float, ci: tuple[float, float], aci_bound: float | None) -> str | None:
     if v.event is None:
         return None
-    bound, lo, hi = v.bound(alpha), ci[0], ci[1]
+    bound, hi = v.bound(alpha), ci[1]
     if aci_bound is not None:
         miss = 1 - cov
         return (f"holds: mean miss {miss:.3f} within alpha +- {aci_bound:.2f}" if abs(miss - alpha) <= aci_bound
@@ -360,43 +357,33 @@ def _verdict(v: _Variant, alpha, cov: float, ci: tuple[float, float], aci_bound:
 
 def _row(key: str, loop: str, v: _Variant, sim: SimulationResult, clear: np.ndarray | None,
          ref_clear: np.ndarray | None, dt: float, horizon: int, aci_bound: float | None) -> GuaranteeRow:
-    s, n = sim.summary, sim.episodes
-    hit = s.collided
-    k = int(hit.sum())
-    has_region = bool(np.any(s.region_steps > 0))
-    cov_step = ci_step = cov_ep = ci_ep = None
-    area, infinite = None, 0
+    s, metrics = sim.summary, summarise(sim)
+    has_region = metrics.coverage_step is not None
+    ci_step, area, infinite, verdict = None, None, 0, None
     if has_region:
-        cov_step, ci_step = step_coverage(s)
-        covered = int(np.sum(s.covered_steps == s.region_steps))
-        cov_ep, ci_ep = covered / n, clopper_pearson(covered, n)
+        ci_step = step_coverage(s)[1]
         finite = np.isfinite(s.region_area)
         infinite = int(np.sum(~finite))
         area = float(np.mean(s.region_area[finite])) if finite.any() else float("inf")
-    alpha = sim.controller["alpha"]
-    verdict = None
-    if has_region and v.event is not None:
-        cov, ci = (cov_ep, ci_ep) if v.event == "episode" else (cov_step, ci_step)
-        verdict = _verdict(v, alpha, cov, ci, aci_bound)
+        if v.event is not None:
+            cov, ci = ((metrics.coverage_episode, metrics.coverage_episode_ci95) if v.event == "episode"
+                       else (metrics.coverage_step, ci_step))
+            verdict = _verdict(v, metrics.alpha, cov, ci, aci_bound)
     cleared = clear_time = None
     if clear is not None and len(clear):
         cleared = float(np.mean(clear >= 0))
         if ref_clear is not None and np.any(ref_clear >= 0):
             steps = np.where(clear >= 0, clear, horizon)[ref_clear >= 0]
             clear_time = float(np.mean(steps) * dt)
-    causes = attribute_collisions(s, has_region)
     return GuaranteeRow(
-        variant=key, loop=loop, name=sim.controller["name"], score=sim.controller["score"], alpha=alpha,
-        guarantee=v.guarantee, event=v.event if has_region else None,
-        bound=v.bound(alpha) if v.bound is not None and has_region else None, verdict=verdict,
-        episodes=n, collisions=k, collision_rate=k / n, collision_ci95=clopper_pearson(k, n),
-        coverage_step=cov_step, coverage_step_ci95=ci_step, coverage_episode=cov_ep, coverage_episode_ci95=ci_ep,
-        mean_region_area=area, infinite_region_episodes=infinite, mean_speed=float(s.mean_speed.mean()),
-        cleared=cleared, clear_time_s=clear_time, infeasible_steps=int(s.infeasible_steps.sum()),
-        infeasible_step_rate=float(s.infeasible_steps.sum() / (s.region_steps.sum() if has_region else n * horizon)),
-        collisions_outside_region=causes["outside_region"], collisions_infeasible=causes["infeasible"],
-        collisions_infeasible_at_rest=causes["infeasible_at_rest"],
-        collisions_stopped=causes["stopped"], collisions_other=causes["other"])
+        variant=key, loop=loop, metrics=metrics, guarantee=v.guarantee,
+        guarantee_event=v.event if has_region else None,
+        bound=v.bound(metrics.alpha) if v.bound is not None and has_region else None, verdict=verdict,
+        coverage_step_ci95=ci_step, finite_region_area=area, infinite_region_episodes=infinite, cleared=cleared,
+        clear_time_s=clear_time,
+        infeasible_step_rate=float(s.infeasible_steps.sum() / (s.region_steps.sum() if has_region
+                                                                else sim.episodes * horizon)),
+        collision_causes=attribute_collisions(s, has_region))
 
 
 # ---------------------------------------------------------------------------------------------- run
@@ -419,77 +406,70 @@ class _Study:
 
     def __init__(self, config: GuaranteeStudyConfig, executor: Executor | None):
         self.config, self.executor = config, executor
-        paper = config.paper
-        self.scenario = scenario = paper.scenario
+        self.scenario = config.scenario
         self.seeds = config.seeds()
         self.timings: dict[str, float] = {}
-        self.filter = paper.safety_filter()
+        self.filter = config.safety_filter()
         self.recalibrations: dict[float, object] = {}
         self.near: dict[tuple[str, str], list[dict]] = {}
 
     def train_and_calibrate(self) -> None:
-        cfg, paper, scenario, seeds = self.config, self.config.paper, self.scenario, self.seeds
+        """The joint fit of :func:`sparc.pipeline.fit` on the collected data, the decoupled twin
+        trained on the same samples with the same recipe and seed, and the calibrations of both."""
+        cfg, scenario, fit_config = self.config, self.scenario, self.config.fit
         start = time.perf_counter()
-        parts = collect_splits(scenario, paper.fit_config(), collection=paper.collection, executor=self.executor,
-                               progress=paper.progress)
-        self.timings["collect"] = time.perf_counter() - start
+        data = collect_data(scenario, fit_config, collection=cfg.collection, executor=self.executor,
+                            progress=cfg.progress)
+        collected = time.perf_counter() - start
+        self.fitted = fit(scenario, fit_config, collection=cfg.collection, data=data, executor=self.executor,
+                          progress=cfg.progress)
+        self.joint, self.joint_training = self.fitted.predictor, self.fitted.training
+        self.timings.update(self.fitted.timings, collect=collected + self.fitted.timings["collect"])
         start = time.perf_counter()
-        x, y = training_samples(parts["train"], paper.history)
-        xv, yv = training_samples(parts["val"], paper.history)
-        train_config = dataclasses.replace(paper.train, seed=seeds["train"])
-        log.info("training the joint and the decoupled predictor on %d samples", len(x))
-        self.joint, self.joint_training = train_mlp(x, y, train_config, val_inputs=xv, val_targets=yv,
-                                                    progress=paper.progress)
-        self.decoupled, self.decoupled_training = train_decoupled(x, y, train_config, val_inputs=xv, val_targets=yv,
-                                                                  progress=paper.progress)
-        self.timings["train"] = time.perf_counter() - start
+        parts = collect_splits(scenario, fit_config, data=data)
+        x, y = training_samples(parts["train"], fit_config.history)
+        xv, yv = training_samples(parts["val"], fit_config.history)
+        log.info("training the decoupled predictor on %d samples", len(x))
+        self.decoupled, decoupled_training = train_decoupled(x, y, fit_config.train, seed=self.seeds["train"],
+                                                             val_inputs=xv, val_targets=yv, progress=cfg.progress)
+        self.decoupled_training = decoupled_training.to_dict()
+        self.timings["train"] += time.perf_counter() - start
         start = time.perf_counter()
-        cal = {}
+        cal, fitted = {}, self.fitted.calibrators
         for pred_name, pred in (("joint", self.joint), ("decoupled", self.decoupled)):
             train_res, cal_res = residuals(pred, parts["train"]), residuals(pred, parts["cal"])
             for score in SCORES:
-                cal[pred_name, "trajectory", score] = ConformalCalibrator(score).fit(train_res).conformalize(cal_res)
+                cal[pred_name, "trajectory", score] = (fitted[score] if pred_name == "joint" else
+                                                       ConformalCalibrator(score).fit(train_res).conformalize(cal_res))
                 if pred_name == "joint":
                     for kind, made in (("step_index", StepIndexCalibrator(score)),
-                                       ("one_step", OneStepCalibrator(score, seed=seeds["one_step"]))):
+                                       ("one_step", OneStepCalibrator(score, seed=self.seeds["one_step"]))):
                         cal[pred_name, kind, score] = made.fit(train_res).conformalize(cal_res)
         self.calibrators = cal
-        self.timings["calibrate"] = time.perf_counter() - start
+        self.timings["calibrate"] += time.perf_counter() - start
         self.variants = self._variants()
         self.reach_v_max = ReachableSetController.from_agent(scenario.agent, self.filter, scenario.dt,
                                                              k=cfg.reach_sigmas).v_max
 
     def _recalibrated(self, alpha: float) -> SPARCController:
         if alpha not in self.recalibrations:
-            scenario, cal, dt = self.scenario, self.calibrators["joint", "trajectory", "joint"], self.scenario.dt
-
-            def make(radius):
-                return SPARCController(self.joint, radius, self.filter, dt, name="sparc_recalibrated",
-                                       score="joint", alpha=alpha)
-
-            start = time.perf_counter()
-            self.recalibrations[alpha] = recalibrate(
-                scenario, self.joint, cal, alpha, make,
-                trajectories=self.config.recalibration_trajectories or self.config.paper.cal_trajectories,
-                seed=self.seeds["recalibrate"], tol=self.config.recalibration_tol,
-                max_iterations=self.config.recalibration_max_iterations, update="plain",
-                shard_size=self.config.paper.shard_size, executor=self.executor)
-            self.timings["recalibrate"] = self.timings.get("recalibrate", 0.0) + time.perf_counter() - start
-            log.info("recalibrated alpha=%g in %d iterations: radius %s -> %s", alpha,
-                     self.recalibrations[alpha].iterations, self.recalibrations[alpha].radii[0],
-                     self.recalibrations[alpha].radius)
-        radius = self.recalibrations[alpha].radius
-        if radius is None:
+            result = recalibrate_closed_loop(self.fitted, self.scenario, self.filter, "joint", alpha,
+                                             self.config.recalibration, name="sparc_recalibrated",
+                                             certify_result=False, executor=self.executor)
+            self.recalibrations[alpha] = result
+            self.timings["recalibrate"] = self.timings.get("recalibrate", 0.0) + result.seconds
+        result = self.recalibrations[alpha]
+        if result.radius is None:
             raise ConfigError(f"closed-loop recalibration at alpha={alpha:g} found no verified radius in "
-                              f"{self.config.recalibration_max_iterations} iterations; raise recalibration_max_iterations")
-        return SPARCController(self.joint, radius, self.filter, self.scenario.dt, name="sparc_recalibrated",
-                               score="joint", alpha=alpha)
+                              f"{self.config.recalibration.max_iterations} iterations; raise "
+                              "recalibration.max_iterations")
+        return self.fitted.with_closed_loop(result).controller("joint", alpha, self.filter, name="sparc_recalibrated")
 
     def _variants(self) -> dict[str, _Variant]:
         cal, f, dt, joint = self.calibrators, self.filter, self.scenario.dt, self.joint
         cfg, steps = self.config, self.scenario.steps
-        n = self.config.paper.cal_trajectories
-        n_recal = cfg.recalibration_trajectories or n
+        n = cfg.fit.cal_trajectories
+        n_recal = cfg.recalibration.trajectories
         one = lambda a: 1 - a  # noqa: E731
         two = lambda a: max(1 - 2 * a, 0.0)  # noqa: E731
         per_step, per_episode = reachable_set_coverage(cfg.reach_sigmas, steps)
@@ -528,11 +508,11 @@ class _Study:
         return out
 
     def simulate(self, controller: Controller, episodes: int, record: int) -> SimulationResult:
-        paper = self.config.paper
+        cfg = self.config
         log.info("evaluating %s score=%s alpha=%s on %d episodes", controller.name, controller.score,
                  controller.alpha, episodes)
         return simulate(self.scenario, controller, episodes=episodes, seed=self.seeds["evaluate"],
-                        shard_size=paper.shard_size, record=record, progress=paper.progress, executor=self.executor)
+                        shard_size=cfg.shard_size, record=record, progress=cfg.progress, executor=self.executor)
 
     def evaluate(self, key: str, alpha: float, loop: str, episodes: int, ref_clear, *,
                  near: bool = False) -> tuple[GuaranteeRow, SimulationResult, np.ndarray | None]:
@@ -617,14 +597,13 @@ def run(config: GuaranteeStudyConfig = GuaranteeStudyConfig(), out: str | Path |
     """Train, calibrate, recalibrate, evaluate every variant on the same episodes and (if ``out``) write the report.
 
     Files in ``out``: ``guarantees_table.md``, ``guarantees_table.csv``, ``guarantees.json``,
-    ``guarantees_sweep.csv`` and (if ``config.paper.figures``) ``calibration_vs_alpha.png``,
+    ``guarantees_sweep.csv`` and (if ``config.figures``) ``calibration_vs_alpha.png``,
     ``coupling_vs_speed.png``. Shards run on ``executor`` or in this process.
     """
     out = Path(out) if out is not None else None
     study = _Study(config, executor)
     study.train_and_calibrate()
-    paper, scenario, alpha = config.paper, study.scenario, config.alpha
-    episodes = paper.episodes
+    scenario, alpha, episodes = study.scenario, config.alpha, config.episodes
     start = time.perf_counter()
     rows, sims = [], {}
     ref_row, sims["reference"], ref_clear = study.evaluate("reference", alpha, "closed", episodes, None)
@@ -652,7 +631,7 @@ def run(config: GuaranteeStudyConfig = GuaranteeStudyConfig(), out: str | Path |
                 sweep.append(study.evaluate(key, a, "closed", sweep_episodes, sweep_ref_clear)[0])
     study.timings["sweep"] = time.perf_counter() - start
 
-    speeds = reference_speeds(scenario, episodes, study.seeds["evaluate"], paper.shard_size)
+    speeds = reference_speeds(scenario, episodes, study.seeds["evaluate"], config.shard_size)
     edges = np.linspace(scenario.speed_min, scenario.speed_max, config.speed_bins + 1)
     coupling = _coupling({"sparc_joint (closed loop)": sims["sparc_joint"],
                           "decoupled_joint (closed loop)": sims["decoupled_joint"],
@@ -661,14 +640,14 @@ def run(config: GuaranteeStudyConfig = GuaranteeStudyConfig(), out: str | Path |
     radii = {key: np.asarray(cal.radius(alpha)).tolist() for key, cal in
              ((f"{p}/{kind}/{s}", c) for (p, kind, s), c in study.calibrators.items())}
     results = jsonable({
-        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": paper.seed, "episodes": episodes,
+        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.fit.seed, "episodes": episodes,
         "sweep_episodes": sweep_episodes,
         "steps": scenario.steps, "alpha": alpha, "scenario": scenario.to_dict(), "agent": scenario.agent.to_dict(),
-        "config": config.to_dict(), "calibration_trajectories": paper.cal_trajectories,
+        "config": config.to_dict(), "calibration_trajectories": config.fit.cal_trajectories,
         "radius_m_per_s": radii, "reach_v_max_m_per_s": study.reach_v_max.tolist(),
         "recalibration": {str(a): r.to_dict() for a, r in study.recalibrations.items()},
-        "training": {name: {"final_train_loss": t.train_loss[-1],
-                            "final_val_loss": t.val_loss[-1] if t.val_loss else None}
+        "training": {name: {"final_train_loss": t["train_loss"][-1],
+                            "final_val_loss": t["val_loss"][-1] if t["val_loss"] else None}
                      for name, t in (("joint", study.joint_training), ("decoupled", study.decoupled_training))},
         "rows": [r.to_dict() for r in rows], "open_loop": [r.to_dict() for r in open_rows],
         "sweep": [r.to_dict() for r in sweep], "coupling": coupling,
@@ -678,7 +657,7 @@ def run(config: GuaranteeStudyConfig = GuaranteeStudyConfig(), out: str | Path |
     })
     result = GuaranteeStudyResult(results, rows + open_rows, sweep, out)
     if out is not None:
-        write_report(result, figures=paper.figures)
+        write_report(result, figures=config.figures)
     return result
 
 
@@ -692,7 +671,7 @@ _COLUMNS = ["variant", "guarantee", "collision_%", "collision_ci95_%", "coverage
 
 
 def _cells(r: dict) -> dict:
-    area = r["mean_region_area"]
+    area, causes = r["finite_region_area"], r["collision_causes"]
     area_text = "" if area is None else f"{area:.3f}" + (f" ({r['infinite_region_episodes']} inf)"
                                                         if r["infinite_region_episodes"] else "")
     return {"variant": r["variant"] + ("" if r["loop"] == "closed" else " (open loop)"), "guarantee": r["guarantee"],
@@ -700,15 +679,14 @@ def _cells(r: dict) -> dict:
             "coverage_step_%": percent(r["coverage_step"]), "coverage_step_ci95_%": interval(r["coverage_step_ci95"]),
             "coverage_episode_%": percent(r["coverage_episode"]),
             "coverage_episode_ci95_%": interval(r["coverage_episode_ci95"]),
-            "bound_%": "" if r["bound"] is None else f"{r['event']} >= {percent(r['bound'])}",
+            "bound_%": "" if r["bound"] is None else f"{r['guarantee_event']} >= {percent(r['bound'])}",
             "verdict": r["verdict"] or "", "region_area_m2": area_text, "mean_speed_m_s": f"{r['mean_speed']:.2f}",
             "cleared_%": percent(r["cleared"], 1),
             "clear_time_s": "" if r["clear_time_s"] is None else f"{r['clear_time_s']:.2f}",
             "infeasible_steps_%": percent(r["infeasible_step_rate"]),
-            "outside_region": "" if r["collisions_outside_region"] is None else str(r["collisions_outside_region"]),
-            "infeasible": f"{r['collisions_infeasible']} ({r['collisions_infeasible_at_rest']} at rest)",
-            "stopped": str(r["collisions_stopped"]),
-            "other": str(r["collisions_other"])}
+            "outside_region": "" if causes["outside_region"] is None else str(causes["outside_region"]),
+            "infeasible": f"{causes['infeasible']} ({causes['infeasible_at_rest']} at rest)",
+            "stopped": str(causes["stopped"]), "other": str(causes["other"])}
 
 
 def _radius_text(key: str, radius) -> str:
@@ -817,7 +795,7 @@ def plot_calibration(sweep: list[dict], path) -> Path:
         cci = np.array([r["collision_ci95"] for r in rows])
         ax.errorbar(a, col, yerr=[col - cci[:, 0], cci[:, 1] - col], marker="o", capsize=3, color="tab:red",
                     label="collision rate")
-        event = rows[0]["event"]
+        event = rows[0]["guarantee_event"]
         if event is not None:
             cov = np.array([r[f"coverage_{event}"] for r in rows])
             ci = np.array([r[f"coverage_{event}_ci95"] for r in rows])
@@ -865,31 +843,11 @@ def plot_coupling(coupling: list[dict], alpha: float, path):
     return save_figure(fig, path)
 
 
-# ---------------------------------------------------------------------------------------------- CLI
-
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``guarantees`` command (``sparc study guarantees ...``); ``args.handler`` is :func:`main_from_args`."""
-    p = subparsers.add_parser("guarantees", help="every baseline and calibration variant against its guarantee",
-                              description="Train SPARC's joint predictor and a decoupled one, calibrate per-episode, "
-                                          "per-step, recalibrated and adaptive variants, and measure collision rate, "
-                                          "coverage, region size and vehicle progress on the same episodes.")
-    p.add_argument("--episodes", type=int, help="closed-loop episodes per controller (default 20000; --full 100000)")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
-    p.add_argument("--out", type=Path, default=Path("sparc-guarantees"), help="output directory")
-    p.add_argument("--full", action="store_true", help="the paper's scale (1e6/1e5 samples, 50 epochs, 1e5 episodes)")
-    p.add_argument("--workers", type=int, help="local worker processes for the simulations (default: all CPUs)")
-    p.add_argument("--threads", type=int, help="torch threads per process (torch.set_num_threads)")
-    p.add_argument("--no-figures", action="store_true", help="skip the plots")
-    p.add_argument("--quiet", action="store_true", help="no progress bars or result table")
-    p.set_defaults(handler=main_from_args)
-    return p
-
-
 def main_from_args(args: argparse.Namespace) -> int:
-    """Run the study from parsed ``args`` (bad input raises; :func:`sparc.cli.main` reports it)."""
+    """``sparc study guarantees`` (declared in :mod:`sparc.cli`): the config from parsed ``args``, then :func:`run`."""
     from sparc.execution import local_executor, set_threads
 
-    changes = {"seed": args.seed, "figures": not args.no_figures, "progress": not args.quiet}
+    changes = {"fit.seed": args.seed, "figures": not args.no_figures, "progress": not args.quiet}
     if args.episodes is not None:
         changes["episodes"] = args.episodes
     config = (GuaranteeStudyConfig.full if args.full else GuaranteeStudyConfig.default)(**changes)

@@ -25,42 +25,45 @@ from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator
 from sparc.control import Controller, ReferenceController, SPARCController
 from sparc.errors import ConfigError, FileFormatError
 from sparc.metrics import ControllerMetrics, EpisodeSummary, event_coverage, summarise
-from sparc.mlp import MLPPredictor, TrainConfig
+from sparc.mlp import MLPPredictor
 from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario, CrosswalkScenario2D
 from sparc.pipeline import FitConfig, FittedSPARC, fit, recalibrate_closed_loop, stage_seeds
 from sparc.safety import PathFilter, SafetyFilter
 from sparc.scenarios import Scenario
 from sparc.simulation import DEFAULT_SHARD_SIZE, SimulationResult, simulate
+from sparc.studies.configs import StudyConfig
+from sparc.studies.published import AUTHORS_TABLE
 
-__all__ = ["PAPER_TABLE", "PaperStudyConfig", "StudyResult", "run", "evaluate", "run_pedestrians", "run_authors",
+__all__ = ["FULL_SCALE", "PaperStudyConfig", "StudyResult", "run", "evaluate", "run_pedestrians", "run_authors",
            "authors_closed_loop", "CALIBRATED_FAMILIES"]
 
 log = logging.getLogger("sparc")
 
-#: Table I of the paper: (absolute %, relative %) per controller.
-PAPER_TABLE = {("sparc", 0.15): (1.62, 14.46), ("sparc", 0.25): (1.96, 17.50), ("sparc", 0.5): (4.21, 37.59),
-               ("vanilla_cbf", None): (10.80, 96.43), ("reference", None): (11.20, 100.00)}
 FITTED_FILE = "fitted.sparc"  # the run's fit (sparc.pipeline.FittedSPARC), reused by a rerun of the same config
+#: The paper's scale, as changes of a study config (:meth:`PaperStudyConfig.full`): 1e6 training /
+#: 1e5 calibration samples (trajectories of 100 steps), 50 epochs, 1e5 episodes.
+FULL_SCALE = {"fit.train_trajectories": 10_000, "fit.val_trajectories": 1_000, "fit.cal_trajectories": 1_000,
+              "fit.train.epochs": 50, "episodes": 100_000}
+#: The crosswalk with a vehicle that cannot stop instantly (:meth:`PaperStudyConfig.vehicle2d`).
+VEHICLE2D = {"scenario": CrosswalkScenario2D(), "fit.horizon": 10, "relative_degree": 2, "episodes": 10_000,
+             "alpha_sweep": ()}
 
 
 @dataclass(frozen=True, kw_only=True)
-class PaperStudyConfig:
+class PaperStudyConfig(StudyConfig):
     """Everything the crosswalk study depends on. ``default()`` runs in minutes, ``full()`` is the paper's scale.
 
-    Sizes count whole trajectories of ``scenario.steps`` steps: the paper's 1e6 training and
-    1e5 calibration samples are 10 000 and 1 000 trajectories of 100 steps. ``collection`` is
-    the scenario the data are collected in, if not ``scenario`` (e.g. reference speeds drawn
-    uniformly for data, a fixed speed for evaluation).
+    ``fit``: the data sizes (whole trajectories of ``scenario.steps`` steps: the paper's 1e6
+    training and 1e5 calibration samples are 10 000 and 1 000 trajectories of 100 steps),
+    history, horizon, training and the run's one seed (``fit.seed``; every stage's seed derives
+    from it, :meth:`seeds`). ``collection`` is the scenario the data are collected in, if not
+    ``scenario`` (e.g. reference speeds drawn uniformly for data, a fixed speed for evaluation).
+    Changes by field or dotted name: :meth:`replace` (``**{"fit.train.epochs": 5}``).
     """
 
     scenario: Scenario = field(default_factory=CrosswalkScenario)
     collection: Scenario | None = None
-    train_trajectories: int = 2_000
-    val_trajectories: int = 200
-    cal_trajectories: int = 1_000
-    history: int = 5
-    horizon: int = 1
-    train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20))
+    fit: FitConfig = field(default_factory=FitConfig)
     gamma: float = 1.0
     gamma2: float = 1.0
     relative_degree: int = 1
@@ -69,7 +72,6 @@ class PaperStudyConfig:
     episodes: int = 20_000
     controllers: tuple[str, ...] | None = None
     shard_size: int = DEFAULT_SHARD_SIZE
-    seed: int = 0
     record: int = 200
     figures: bool = True
     progress: bool = False
@@ -78,11 +80,11 @@ class PaperStudyConfig:
     open_loop_episodes: int | None = 5_000
 
     def __post_init__(self):
-        for name in ("train_trajectories", "val_trajectories", "cal_trajectories", "history", "horizon",
-                     "episodes", "shard_size"):
+        if not isinstance(self.fit, FitConfig):
+            raise ConfigError(f"PaperStudyConfig.fit must be a sparc.pipeline.FitConfig; got {type(self.fit).__name__}")
+        for name in ("episodes", "shard_size"):
             check_positive_int(getattr(self, name), f"PaperStudyConfig.{name}")
         check_positive_int(self.record, "PaperStudyConfig.record", minimum=0)
-        check_positive_int(self.seed, "PaperStudyConfig.seed", minimum=0)
         for a in self.alphas + self.alpha_sweep:
             check_alpha(a, "PaperStudyConfig alpha")
         for name in ("gamma", "gamma2"):
@@ -96,8 +98,8 @@ class PaperStudyConfig:
         if self.closed_loop_families is not None:
             bad = set(self.closed_loop_families) - set(CALIBRATED_FAMILIES)
             if bad:
-                raise ConfigError(f"PaperStudyConfig.closed_loop_families must name some of {list(CALIBRATED_FAMILIES)}; "
-                                  f"got {sorted(bad)}")
+                raise ConfigError("PaperStudyConfig.closed_loop_families must name some of "
+                                  f"{list(CALIBRATED_FAMILIES)}; got {sorted(bad)}")
         if self.open_loop_episodes is not None:
             check_positive_int(self.open_loop_episodes, "PaperStudyConfig.open_loop_episodes", minimum=0)
         if self.controllers is not None:
@@ -107,46 +109,16 @@ class PaperStudyConfig:
                                   f"got {list(self.controllers)!r}")
 
     @classmethod
-    def _check_keys(cls, keys) -> None:
-        unknown = set(keys) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ConfigError(f"unknown PaperStudyConfig keys {sorted(unknown)}; known keys: "
-                              f"{', '.join(f.name for f in dataclasses.fields(cls))}")
+    def full(cls, **changes) -> "PaperStudyConfig":
+        """The paper's scale (:data:`FULL_SCALE`), with ``changes``."""
+        return cls._preset(FULL_SCALE, changes=changes)
 
     @classmethod
-    def _preset(cls, base: dict, overrides: dict) -> "PaperStudyConfig":
-        """``base`` with ``overrides``; unknown keys are rejected."""
-        cls._check_keys(overrides)
-        return cls(**{**base, **overrides})
-
-    @classmethod
-    def default(cls, **overrides) -> "PaperStudyConfig":
-        """Minutes on 2 cores: 2e5 training samples, 20 epochs, 2e4 episodes."""
-        return cls._preset({}, overrides)
-
-    @staticmethod
-    def scale() -> dict:
-        """The paper's sizes: 1e6 training / 1e5 calibration samples, 50 epochs, 1e5 episodes."""
-        return dict(train_trajectories=10_000, val_trajectories=1_000, cal_trajectories=1_000,
-                    train=TrainConfig(epochs=50), episodes=100_000)
-
-    @classmethod
-    def full(cls, **overrides) -> "PaperStudyConfig":
-        """The paper's scale (:meth:`scale`)."""
-        return cls._preset(cls.scale(), overrides)
-
-    @classmethod
-    def vehicle2d(cls, **overrides) -> "PaperStudyConfig":
+    def vehicle2d(cls, **changes) -> "PaperStudyConfig":
         """The crosswalk with a vehicle that cannot stop instantly (:class:`CrosswalkScenario2D`):
-        second-order barrier and joint regions over a 1 s horizon (10 steps)."""
-        base = dict(scenario=CrosswalkScenario2D(), horizon=10, relative_degree=2, gamma=1.0, gamma2=1.0,
-                    episodes=10_000, alpha_sweep=())
-        return cls._preset(base, overrides)
-
-    def replace(self, **changes) -> "PaperStudyConfig":
-        """A copy with ``changes``; unknown keys are rejected."""
-        self._check_keys(changes)
-        return dataclasses.replace(self, **changes)
+        second-order barrier and joint regions over a 1 s horizon (10 steps) (:data:`VEHICLE2D`),
+        with ``changes`` (``vehicle2d(**FULL_SCALE)`` at the paper's scale)."""
+        return cls._preset(VEHICLE2D, changes=changes)
 
     def closed_loop_applies(self, family: str) -> bool:
         """Whether ``family``'s controllers are calibrated in closed loop (``closed_loop`` set and
@@ -156,17 +128,11 @@ class PaperStudyConfig:
             return False
         return self.closed_loop_families is None or family in self.closed_loop_families
 
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["scenario"] = self.scenario.to_dict()
-        d["collection"] = None if self.collection is None else self.collection.to_dict()
-        return d
-
     @property
     def scores(self) -> tuple[str, ...]:
         """Score variants this study calibrates: the paper's, the joint one, and with a horizon
         ``k > 1`` the two scores over the ``k`` steps (:class:`HorizonCalibrator`)."""
-        return SCORES + (HorizonCalibrator.SCORES if self.horizon > 1 else ())
+        return SCORES + (HorizonCalibrator.SCORES if self.fit.horizon > 1 else ())
 
     @property
     def families(self) -> tuple[str, ...]:
@@ -178,7 +144,7 @@ class PaperStudyConfig:
         if self.controllers is not None:
             return tuple(self.controllers)
         out = ("reference", "vanilla", "cbf:paper", "cbf:joint")
-        if self.horizon > 1:
+        if self.fit.horizon > 1:
             out += ("cbf:horizon",)
             if self.scenario.system.input_dim == 1:
                 out += ("path:horizon", "path:horizon_agent", "path:none")
@@ -191,14 +157,8 @@ class PaperStudyConfig:
                             relative_degree=self.relative_degree)
 
     def seeds(self) -> dict[str, int]:
-        """Independent seeds for each stage, derived from ``seed`` (:func:`sparc.pipeline.stage_seeds`)."""
-        return stage_seeds(self.seed)
-
-    def fit_config(self) -> FitConfig:
-        """What :func:`sparc.pipeline.fit` needs of this study: sizes, history, horizon, training, seed."""
-        return FitConfig(train_trajectories=self.train_trajectories, val_trajectories=self.val_trajectories,
-                         cal_trajectories=self.cal_trajectories, history=self.history, horizon=self.horizon,
-                         train=self.train, seed=self.seed)
+        """Every stage's seed, from the run's one seed ``fit.seed`` (:func:`sparc.pipeline.stage_seeds`)."""
+        return stage_seeds(self.fit.seed)
 
 
 @dataclass
@@ -243,11 +203,12 @@ def _controllers(config: PaperStudyConfig, predictor: MLPPredictor, calibrators:
         elif family == "vanilla":
             out.append(SPARCController.vanilla(predictor, cbf, scenario.dt))
         elif family == "path:none":
-            out.append(SPARCController(predictor, np.zeros((config.horizon, 2)), path, scenario.dt, name="path_point"))
+            out.append(SPARCController(predictor, np.zeros((config.fit.horizon, 2)), path, scenario.dt,
+                                       name="path_point"))
         else:
             if score not in calibrators:
                 raise ConfigError(f"controller family {family!r} needs the {score!r} calibration, which a study "
-                                  f"with horizon={config.horizon} does not make")
+                                  f"with fit.horizon={config.fit.horizon} does not make")
             filt = cbf if kind == "cbf" else path
             name = "sparc" if kind == "cbf" else "sparc_path"
             for a in alphas:
@@ -309,11 +270,11 @@ def _evaluate(config: PaperStudyConfig, predictor, calibrators, timings: dict, o
     reference_rate = summarise(sims[0]).collision_rate
     metrics = [summarise(s, reference_rate) for s in sims]
     if config.open_loop_episodes != 0:
-        metrics = [m if ctl.event is None or m.alpha not in config.alphas else _open_loop(config, ctl, m, sim, seed, executor)
-                   for ctl, m, sim in zip(controllers, metrics, sims)]
+        metrics = [m if ctl.event is None or m.alpha not in config.alphas
+                   else _open_loop(config, ctl, m, sim, seed, executor) for ctl, m, sim in zip(controllers, metrics, sims)]
     timings["evaluate"] = time.perf_counter() - start
     results = jsonable({
-        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.seed,
+        "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.fit.seed,
         "episodes": config.episodes, "steps": scenario.steps,
         "scenario": scenario.to_dict(), "agent": scenario.agent.to_dict(), "config": config.to_dict(),
         "radius_m_per_s": {score: {str(a): calibrators[score].radius(a).tolist()
@@ -406,7 +367,7 @@ def _in_background(fn, *args) -> Future:
 
 
 def _fit(config: PaperStudyConfig, executor) -> FittedSPARC:
-    return fit(config.scenario, config.fit_config(), collection=config.collection, executor=executor,
+    return fit(config.scenario, config.fit, collection=config.collection, executor=executor,
                progress=config.progress)
 
 
@@ -431,7 +392,7 @@ def _load_fitted(config: PaperStudyConfig, out: Path) -> FittedSPARC | None:
         log.warning("not reusing the fitted model in %s: %s", out, exc)
         return None
     collection = None if config.collection is None else jsonable(config.collection.to_dict())
-    if (jsonable(fitted.config.to_dict()) != jsonable(config.fit_config().to_dict()) or fitted.collection != collection
+    if (fitted.config != config.fit or fitted.collection != collection
             or not set(config.scores) <= set(fitted.calibrators)):
         return None
     if fitted.sources != sources_digest():
@@ -445,7 +406,7 @@ def evaluate(config: PaperStudyConfig, fitted, out: str | Path | None = None, *,
              executor: Executor | None = None) -> StudyResult:
     """Evaluate every controller with a saved fit (the path of a :meth:`FittedSPARC.save` file), no training."""
     fitted = FittedSPARC.load(fitted, scenario=config.scenario)
-    config = config.replace(history=fitted.config.history, horizon=fitted.config.horizon)
+    config = config.replace(fit=fitted.config)
     out = Path(out) if out is not None else None
     study = _evaluate(config, fitted.predictor, fitted.calibrators, {"collect": 0.0, "train": 0.0, "calibrate": 0.0},
                       out, executor, fitted)
@@ -479,13 +440,6 @@ def run_pedestrians(config: PaperStudyConfig, counts=(1, 3, 9), out: str | Path 
     return doc
 
 
-#: The SPARC authors' released results (1000 episodes each): pedestrians -> collision % of
-#: Random (15 m/s), SPARC alpha 0.15 / 0.25 / 0.5, no conformal (alpha 1), and SPARC 0.15's mean speed.
-AUTHORS_TABLE = {1: (17.4, 2.3, 2.4, 3.0, 3.8, 10.51), 3: (42.1, 7.6, 8.5, 9.5, 17.4, 7.05),
-                 5: (62.1, 8.9, 10.7, 13.1, 23.7, 5.50), 7: (74.9, 6.0, 8.5, 12.2, 25.3, 4.77),
-                 9: (82.3, 4.3, 6.3, 9.9, 25.3, 4.47)}
-
-
 #: The controllers of the authors' benchmark: the reference ("Random"), the paper's SPARC
 #: (one-step regions, CBF-QP) with and without conformal radius, and SPARC with the path filter
 #: on per-agent multi-step regions, with and without conformal radius.
@@ -496,8 +450,9 @@ def authors_closed_loop(config: PaperStudyConfig) -> ClosedLoopConfig:
     """The authors' benchmark's default closed-loop calibration of its path-filter rows: as many
     rollouts per iteration as the open-loop calibration has trajectories, length-weighted for
     the pooled (step, pedestrian) event its table shows, seeded from the study's seed."""
-    return ClosedLoopConfig(trajectories=config.cal_trajectories, certify_trajectories=2 * config.cal_trajectories,
-                            weighting="length", seed=int(np.random.SeedSequence(config.seed).generate_state(8)[7]))
+    n = config.fit.cal_trajectories
+    return ClosedLoopConfig(trajectories=n, certify_trajectories=2 * n, weighting="length",
+                            seed=int(np.random.SeedSequence(config.fit.seed).generate_state(8)[7]))
 def authors_prefix(pedestrian_model: str) -> str:
     """Name stem of the authors' benchmark outputs for a pedestrian model: ``authors`` (paper), ``authors_released``."""
     return "authors" if pedestrian_model == "paper" else f"authors_{pedestrian_model}"

@@ -56,11 +56,14 @@ import numpy as np
 from sparc._io import atomic_write_bytes, atomic_write_text, write_json
 from sparc._validation import check_alpha, check_choice, check_positive, check_positive_int
 from sparc.errors import ConfigError
+from sparc.gating import GATE_RULES, choose_gates
+from sparc.metrics import Z95
+from sparc.recorded import ETHUCY_SCENES
 from sparc.studies.tables import interval, markdown, percent
 
 __all__ = ["FORMATS", "PREDICTORS", "DEFAULT_PREDICTORS", "REGIONS", "CALIBRATIONS", "PROTOCOLS", "STRATA",
            "RealStudyConfig", "RealStudyResult", "clustered_interval", "paired_bootstrap", "aci_misses", "aci_misses_stream", "run",
-           "write_report", "add_parser", "main_from_args"]
+           "write_report", "main_from_args"]
 
 log = logging.getLogger("sparc")
 
@@ -72,12 +75,9 @@ CALIBRATIONS = ("trajectory", "step")
 PROTOCOLS = ("clips", "scenario", "scene", "transfer")
 #: Distance strata (m) to the nearest vehicle at the prediction time; "all" also counts samples without one.
 STRATA = {"all": (-math.inf, math.inf), "<5m": (0.0, 5.0), "5-10m": (5.0, 10.0), ">10m": (10.0, math.inf)}
-_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")  # == sparc.recorded.ETHUCY_SCENES (checked by the tests)
 FORMAT_DEFAULTS = {"citr": {"dt": 0.1, "max_gap": 0.1}, "dut": {"dt": 0.1, "max_gap": 0.1},
                    "ethucy": {"dt": 0.4, "max_gap": 0.4}}
-_GATE_RULES = ("pooled", "every_set")  # == sparc.coupled.GATE_RULES (checked by the tests; torch not imported)
 _KALMAN_ACCEL = (0.25, 0.5, 1.0, 2.0, 4.0)  # m/s^2, chosen on the training clips
-_Z95 = 1.959963984540054
 
 
 def _specs(value, name: str) -> tuple[tuple[str, Path], ...]:
@@ -120,7 +120,7 @@ class RealStudyConfig:
     folds: int = 5
     epochs: int = 60
     seed: int = 0
-    scenes: tuple[str, ...] = _SCENES
+    scenes: tuple[str, ...] = ETHUCY_SCENES
     require_vehicle: bool = True
     aci_gamma: float = 0.05
     step_draws: int = 20
@@ -167,7 +167,7 @@ class RealStudyConfig:
         check_positive_int(self.seed, "RealStudyConfig.seed", minimum=0)
         check_positive_int(self.sample_clips, "RealStudyConfig.sample_clips", minimum=0)
         check_positive(self.aci_gamma, "RealStudyConfig.aci_gamma")
-        check_choice(self.gate_rule, "gate rule", _GATE_RULES)
+        check_choice(self.gate_rule, "gate rule", GATE_RULES)
         object.__setattr__(self, "alphas", tuple(self.alphas))
         if not self.alphas:
             raise ConfigError("RealStudyConfig.alphas must hold at least one alpha; got ()")
@@ -180,7 +180,7 @@ class RealStudyConfig:
             raise ConfigError("predictor 'coupled' falls back to 'vehicle_free'; add it to predictors")
         object.__setattr__(self, "scenes", tuple(self.scenes))
         for s in self.scenes:
-            check_choice(s, "ETH/UCY scene", _SCENES)
+            check_choice(s, "ETH/UCY scene", ETHUCY_SCENES)
         if self.out is not None:
             object.__setattr__(self, "out", Path(self.out))
 
@@ -222,18 +222,18 @@ class RealStudyResult:
         from sparc import __version__
         from sparc._io import sources_digest
 
-        return _jsonable({"sparc_version": __version__, "sparc_sources": sources_digest(),
+        return _strict_json({"sparc_version": __version__, "sparc_sources": sources_digest(),
                           "config": self.config.to_dict(), "errors": self.errors,
                           "differences": self.differences, "regions": self.regions, "aci": self.aci,
                           "folds": self.folds, "timings_s": self.timings_s})
 
 
-def _jsonable(obj):
+def _strict_json(obj):
     """``obj`` with non-finite floats as ``None`` (strict JSON)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): _strict_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [_strict_json(v) for v in obj]
     if isinstance(obj, (float, np.floating)):
         return float(obj) if math.isfinite(obj) else None
     if isinstance(obj, (np.integer, np.bool_)):
@@ -243,7 +243,7 @@ def _jsonable(obj):
 
 # ------------------------------------------------------------------------------------------ statistics
 
-def clustered_interval(values, clusters, level_z: float = _Z95) -> tuple[float, float, float]:
+def clustered_interval(values, clusters, level_z: float = Z95) -> tuple[float, float, float]:
     """Mean of ``values: (n,)`` (e.g. 0/1 coverage) and its cluster-robust interval over ``clusters: (n,)``.
 
     ``p = sum(v) / n``, ``Var = C / (C - 1) sum_c (y_c - p n_c)^2 / n^2`` with ``y_c`` the sum and
@@ -459,11 +459,10 @@ def _choose_gate(config: RealStudyConfig, train, models, val, seed: int) -> dict
 
     With at least two scenario groups among the training clips, each group in turn is held out:
     a vehicle-free and a coupled model are fitted on the other groups (as the outer ones are),
-    and their errors on the held-out group enter :func:`sparc.coupled.choose_gates` (rule
+    and their errors on the held-out group enter :func:`sparc.gating.choose_gates` (rule
     ``config.gate_rule``). With one group, the held-out
     training clips ``val`` are the one held-out set. No vehicle in the training clips: ``d_star = 0``.
     """
-    from sparc.coupled import choose_gates
 
     k = max(config.steps)
     coupled, free = models["coupled"], models["vehicle_free"]
@@ -527,7 +526,7 @@ def _fit(config: RealStudyConfig, train, seed: int, info: dict) -> dict:
     for name, model in models.items():
         out[name] = lambda s, m=model: m.predict_horizon(*_inputs(s))
     if "paper_mlp" in config.predictors:
-        base, _ = train_mlp(_centred(fit), fit.targets, TrainConfig(epochs=config.epochs, batch_size=256, seed=seed))
+        base, _ = train_mlp(_centred(fit), fit.targets, TrainConfig(epochs=config.epochs, batch_size=256), seed=seed)
         mlp = HorizonPredictor(base, k)
         out["paper_mlp"] = lambda s: mlp.predict_horizon(_centred(s))[:, 0]
     return {p: out[p] for p in config.predictors}
@@ -854,36 +853,8 @@ def _spec(text: str, default_format: str | None) -> tuple[str, Path]:
     return default_format, Path(text)
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add the ``real`` command (``sparc study real ...``) to an argparse ``subparsers`` object."""
-    p = subparsers.add_parser("real", help="forecasting errors and conformal coverage on recorded pedestrians",
-                              description="Fit constant velocity, a Kalman filter, the vehicle-free and the coupled "
-                                          "predictor on recorded pedestrians; measure errors and split-conformal and "
-                                          "adaptive coverage on held-out clips.")
-    p.add_argument("--data", nargs="+", default=[], help="data sets FORMAT:PATH (or PATH with --format)")
-    p.add_argument("--format", choices=FORMATS, help="format of --data paths given without FORMAT:")
-    p.add_argument("--train-data", nargs="+", default=[], help="transfer: train and calibrate on FORMAT:PATH ...")
-    p.add_argument("--test-data", nargs="+", default=[], help="transfer: test on FORMAT:PATH ...")
-    p.add_argument("--protocols", nargs="+", choices=PROTOCOLS, help="default: clips scenario (scene for ethucy)")
-    p.add_argument("--predictors", nargs="+", choices=PREDICTORS, default=list(DEFAULT_PREDICTORS))
-    p.add_argument("--out", type=Path, default=Path("sparc-real-results"), help="output directory")
-    p.add_argument("--dt", type=float, help="time step in s (default: 0.1 citr/dut, 0.4 ethucy)")
-    p.add_argument("--horizons", type=float, nargs="+", help="horizons in s (default: one step, 0.4, 1.0, 2.0)")
-    p.add_argument("--history", type=int, default=8, help="history length H in steps (default 8)")
-    p.add_argument("--alphas", type=float, nargs="+", default=[0.05, 0.10, 0.20], help="miscoverage levels")
-    p.add_argument("--folds", type=int, default=5, help="leave-clips-out folds (default 5)")
-    p.add_argument("--epochs", type=int, default=60, help="most training epochs (default 60, early stopping)")
-    p.add_argument("--seed", type=int, default=0, help="master seed (default 0)")
-    p.add_argument("--scenes", nargs="+", choices=_SCENES, default=list(_SCENES), help="ethucy test scenes")
-    p.add_argument("--threads", type=int, help="torch threads (torch.set_num_threads)")
-    p.add_argument("--no-figures", action="store_true", help="skip the clip figures")
-    p.add_argument("--quiet", action="store_true", help="no result table")
-    p.set_defaults(handler=main_from_args)
-    return p
-
-
 def main_from_args(args: argparse.Namespace) -> int:
-    """Run the study from parsed ``args`` (bad input raises; :func:`sparc.cli.main` reports it)."""
+    """``sparc study real`` (declared in :mod:`sparc.cli`): the config from parsed ``args``, then :func:`run`."""
     from sparc.execution import set_threads
 
     config = RealStudyConfig(data=tuple(_spec(d, args.format) for d in args.data),

@@ -6,6 +6,7 @@ from pathlib import Path
 
 from sparc._io import atomic_write_text
 from sparc.metrics import ControllerMetrics
+from sparc.studies.published import AUTHORS_TABLE, PAPER_TABLE
 from sparc.studies.tables import csv_text, markdown, percent
 
 __all__ = ["claims", "table_rows", "write_report"]
@@ -113,8 +114,6 @@ def claims(metrics: list[ControllerMetrics], alphas, calibration_size: int) -> l
 
 def write_report(study, config, predictor, calibrators) -> None:
     """Write ``table.md``, ``table.csv`` and (if ``config.figures``) the figures into ``study.out``."""
-    from sparc.studies.paper import PAPER_TABLE
-
     out: Path = study.out
     rows = table_rows(study.metrics, config.alphas, PAPER_TABLE)
     atomic_write_text(out / "table.csv", csv_text(rows, _COLUMNS))
@@ -144,8 +143,6 @@ def write_report(study, config, predictor, calibrators) -> None:
 
 def write_pedestrian_table(out: Path, studies: dict, alphas) -> None:
     """One table over pedestrian counts: ``pedestrians_table.md`` and ``.csv``."""
-    from sparc.studies.paper import PAPER_TABLE
-
     columns = ["pedestrians"] + _COLUMNS
     rows = [{"pedestrians": str(n), **row} for n, st in studies.items()
             for row in table_rows(st.metrics, alphas, PAPER_TABLE if n == 1 else {})]
@@ -169,8 +166,6 @@ def authors_rows(studies: dict) -> list[dict]:
     columns of controllers a study did not evaluate are empty. "Beats theirs": our 95 % upper
     bound below their rate at an equal or higher mean speed.
     """
-    from sparc.studies.paper import AUTHORS_TABLE
-
     def cell(m):
         return "" if m is None else f"{percent(m.collision_rate)} [{percent(m.collision_ci95[0])}, {percent(m.collision_ci95[1])}]"
 

@@ -12,7 +12,7 @@ A sweep file has three tables, every key optional::
 
     [base]                        # PaperStudyConfig fields fixed for every run
     episodes = 2000
-    train.epochs = 5              # nested configs by dotted keys (or a [base.train] table)
+    fit.train.epochs = 5          # nested configs by dotted keys (or a [base.fit.train] table)
 
     [grid]                        # lists of values; the runs are their Cartesian product
     gamma = [0.5, 1.0, 2.0]
@@ -20,9 +20,13 @@ A sweep file has three tables, every key optional::
     alpha_sweep = [[0.1, 0.2], [0.3]]   # a list-valued field takes a list of lists
 
 Keys of ``[base]`` and ``[grid]``: every field of :class:`~sparc.studies.paper.PaperStudyConfig`,
-of its ``scenario`` (``scenario.pedestrian.*`` for the pedestrian model) and of its ``train``
-recipe that holds a boolean, number, string or list, except ``seed``, ``figures``, ``progress``
-and ``train.seed``, which the sweep sets. Unknown keys are rejected, naming the allowed ones.
+of its ``scenario`` (``scenario.pedestrian.*`` for the pedestrian model), of its ``fit``
+(:class:`sparc.pipeline.FitConfig`: ``fit.cal_trajectories``, ``fit.horizon``, ...) and of
+``fit.train`` (:class:`sparc.mlp.TrainConfig`) that holds a boolean, number, string or list,
+except ``fit.seed``, ``figures`` and ``progress``, which the sweep sets. Unknown keys are
+rejected, naming the allowed ones. The flat names of earlier releases (``cal_trajectories``,
+``train.epochs``, ...: :data:`ALIASES`) are read as their ``fit.`` names, with a warning, for one
+release.
 
 Runs: ``n_runs = (product of the grid's list lengths) * (len(seeds) or repeats)``, in the order
 of the grid's keys in the file (the last key varying fastest), seeds innermost. With ``seeds``
@@ -51,6 +55,7 @@ import logging
 import re
 import sys
 import tomllib
+import warnings
 from concurrent.futures import Executor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,10 +65,11 @@ import numpy as np
 from sparc import __version__
 from sparc._io import atomic_write_text, jsonable, read_results, sources_digest, write_results
 from sparc.errors import ConfigError, FileFormatError
+from sparc.studies.configs import replace_nested
 from sparc.studies.paper import PaperStudyConfig
 from sparc.studies.tables import csv_text, markdown, percent
 
-__all__ = ["SweepConfig", "RunSpec", "SweepResult", "SweepError", "load", "expand", "run_sweep", "add_parser",
+__all__ = ["ALIASES", "SweepConfig", "RunSpec", "SweepResult", "SweepError", "load", "expand", "run_sweep",
            "out_dir", "main_from_args"]
 
 log = logging.getLogger("sparc")
@@ -72,8 +78,13 @@ _SWEEP_KEYS = ("master_seed", "repeats", "seeds", "preset", "figures", "plot_x")
 _PRESETS = {"default": PaperStudyConfig.default, "full": PaperStudyConfig.full,
             "vehicle2d": PaperStudyConfig.vehicle2d}
 #: Fields the sweep sets itself, and where they come from.
-_RESERVED = {"seed": "[sweep] master_seed or seeds", "figures": "[sweep] figures", "progress": "the sweep (always off)",
-             "train.seed": "the run's seed (PaperStudyConfig.seeds())"}
+_RESERVED = {"fit.seed": "[sweep] master_seed or seeds", "figures": "[sweep] figures",
+             "progress": "the sweep (always off)"}
+#: The flat keys of the release before ``PaperStudyConfig.fit`` and their names now (and the
+#: ``train`` table's: ``train.epochs`` is ``fit.train.epochs``); accepted with a warning until the next release.
+ALIASES = {"train_trajectories": "fit.train_trajectories", "val_trajectories": "fit.val_trajectories",
+           "cal_trajectories": "fit.cal_trajectories", "history": "fit.history", "horizon": "fit.horizon",
+           "train": "fit.train", "seed": "fit.seed"}
 _NOT_RESULTS = ("figures", "progress")  # config fields that do not change a run's results
 
 
@@ -107,7 +118,7 @@ def _flatten(table: dict, schema: dict, where: str, prefix: str = "") -> dict:
     """``{"train": {"epochs": 2}}`` -> ``{"train.epochs": 2}``, rejecting keys not in ``schema``."""
     out = {}
     for key, value in table.items():
-        name = prefix + key
+        name = _current(prefix + key, where)
         is_group = any(k.startswith(name + ".") for k in schema)
         if name in _RESERVED:
             raise ConfigError(f"{name!r} cannot be set in [{where}]: it is set by {_RESERVED[name]}")
@@ -120,6 +131,17 @@ def _flatten(table: dict, schema: dict, where: str, prefix: str = "") -> dict:
         else:
             raise ConfigError(f"unknown key {name!r} in [{where}]; allowed: {_allowed(schema, prefix)}")
     return out
+
+
+def _current(name: str, where: str) -> str:
+    """``name``, or the name now of an old key (:data:`ALIASES`), with a warning naming it."""
+    head, dot, rest = name.partition(".")
+    if head not in ALIASES:
+        return name
+    new = ALIASES[head] + dot + rest
+    warnings.warn(f"[{where}] {name} is the old name of {new}; write {new} (the old name is read until the next "
+                  "release)", FutureWarning, stacklevel=2)
+    return new
 
 
 def _coerce(value, default, where: str):
@@ -141,20 +163,6 @@ def _coerce(value, default, where: str):
     if not ok:
         raise ConfigError(f"{where} must be {expected}; got {value!r}")
     return value
-
-
-def _apply(obj, changes: dict):
-    """``obj`` (a dataclass) with dotted-key ``changes``; nested dataclasses replaced in turn."""
-    direct, nested = {}, {}
-    for name, value in changes.items():
-        head, _, rest = name.partition(".")
-        if rest:
-            nested.setdefault(head, {})[rest] = value
-        else:
-            direct[head] = value
-    for head, sub in nested.items():
-        direct[head] = _apply(getattr(obj, head), sub)
-    return dataclasses.replace(obj, **direct)
 
 
 def _check_int(value, where: str, minimum: int) -> int:
@@ -214,7 +222,7 @@ class SweepConfig:
         base = {k: _coerce(v, schema[k], f"[base] {k}")
                 for k, v in _flatten(doc.get("base", {}), schema, "base").items()}
         try:
-            base_config = _apply(preset_config, base)
+            base_config = replace_nested(preset_config, base)
         except (ValueError, TypeError) as exc:
             raise ConfigError(f"[base]: {exc}") from exc
         grid = []
@@ -228,12 +236,12 @@ class SweepConfig:
                 if values.count(v) > 1:
                     raise ConfigError(f"[grid] {key} lists {v!r} more than once")
                 try:
-                    _apply(base_config, {key: v})
+                    replace_nested(base_config, {key: v})
                 except (ValueError, TypeError) as exc:
                     raise ConfigError(f"[grid] {key} = {v!r}: {exc}") from exc
             grid.append((key, values))
         choices = [k for k, _ in grid] + ["seed"]
-        plot_x = opts.get("plot_x", choices[0])
+        plot_x = _current(opts["plot_x"], "sweep") if "plot_x" in opts else choices[0]
         if plot_x not in choices:
             raise ConfigError(f"[sweep] plot_x must be a [grid] key or 'seed'; choose one of "
                               f"{', '.join(map(repr, choices))}; got {plot_x!r}")
@@ -311,7 +319,7 @@ def expand(config: SweepConfig) -> list[RunSpec]:
             index = p * per_point + r
             seed = config.seeds[r] if config.seeds is not None else spawned[index]
             try:
-                run_config = _apply(config.base, {**params, "seed": seed})
+                run_config = replace_nested(config.base, {**params, "fit.seed": seed})
             except (ValueError, TypeError) as exc:
                 raise ConfigError(f"[grid] run {index} ({', '.join(f'{k}={_text(v)}' for k, v in params.items())}): "
                                   f"{exc}") from exc
@@ -516,19 +524,6 @@ def run_sweep(sweep_config: SweepConfig | str | Path, out_dir, executor: Executo
     return result
 
 
-def add_parser(subparsers) -> argparse.ArgumentParser:
-    """Add ``sparc sweep CONFIG [--out DIR] [--scheduler ADDRESS | --cluster local] [--workers N]``."""
-    p = subparsers.add_parser("sweep", help="run a grid of studies from a TOML sweep file, locally or on Dask")
-    p.add_argument("config", type=Path, help="sweep file (TOML; see docs/sweeps.md)")
-    p.add_argument("--out", type=Path, help="output directory (default: sweep-results/<config file stem>)")
-    where = p.add_mutually_exclusive_group()
-    where.add_argument("--scheduler", metavar="ADDRESS", help="run on the Dask scheduler at ADDRESS (tcp://host:8786)")
-    where.add_argument("--cluster", choices=["local"], help="run on a new Dask LocalCluster")
-    p.add_argument("--workers", type=int, help="local worker processes, or LocalCluster workers (default: all CPUs)")
-    p.add_argument("--quiet", action="store_true", help="no log lines, no table on stdout")
-    return p
-
-
 def _quiet_dask() -> None:
     """Keep Dask's INFO lines (scheduler, nanny, worker start and stop) out of the CLI's log; warnings stay."""
     try:
@@ -544,7 +539,7 @@ def out_dir(args: argparse.Namespace) -> Path:
 
 
 def main_from_args(args: argparse.Namespace) -> int:
-    """Run ``sparc sweep``: 0 when every run is done, 1 when some failed, 2 on bad input
+    """Run ``sparc sweep`` (declared in :mod:`sparc.cli`): 0 when every run is done, 1 when some failed, 2 on bad input
     (:func:`sparc.cli.main` checks the options first)."""
     from sparc.execution import dask_executor, local_executor
 
