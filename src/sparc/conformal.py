@@ -231,40 +231,26 @@ class ConformalCalibrator:
 class HorizonCalibrator(ConformalCalibrator):
     """Calibration of ``k``-step forecasts: the multi-step regions.
 
-    Residuals of mean velocities over ``j = 1..k`` steps, ``(K, T, N, k, 2)``, normalised by
-    scales ``s_{j,c}`` (RMS on the training split); the radii ``q s_j`` (``(k, 2)``, m/s) make
-    the boxes ``Y_t + j dt (v_hat_j +- q s_j)``. Two scores:
+    Residuals of mean velocities over ``j = 1..k`` steps, ``(K, T, N, k, 2)`` (``T`` windows),
+    normalised by scales ``s_{j,c}`` (RMS on the training split); radii ``q s_j``, ``(k, 2)``
+    m/s, make the boxes ``Y_t + j dt (v_hat_j +- q s_j)`` (:func:`sparc.regions.horizon_boxes`).
 
-    * ``"horizon"`` (whole episode, every agent): ``R = sup_{t, n, j, c} |e_{t,n,j,c}| / s_{j,c}``.
-      The boxes hold every agent at every one of the next ``k`` steps, from every step of an
-      episode, with probability ``>= 1 - alpha``.
-    * ``"horizon_agent"`` (one step, one agent): calibration trajectory ``i`` contributes
-      ``max_{j,c} |e_{t_i,n_i,j,c}| / s_{j,c}`` at one step ``t_i`` drawn uniformly from
-      ``t < min(L_i, T - k + 1)`` (``L_i`` the steps before its episode finished; the windows
-      of the residual array) and one agent ``n_i`` drawn uniformly (from ``seed``, required
-      for this score), so the ``K`` scores are i.i.d. Guarantee, for a new episode from the
-      calibration episodes' distribution: at a step drawn the same way, a uniformly drawn agent
-      lies in its boxes at every one of the next ``k`` steps with probability ``>= 1 - alpha``
-      (per agent and step, as a per-sample calibration of each pedestrian claims; not for all
-      agents at once, not for the whole episode, and not in closed loop, where the vehicle's
-      reactions shift the distribution). The probability is marginal over the calibration
-      episodes, the new episode, its drawn step and agent, *and the calibration's draws*: for
-      one fixed draw pattern it can be far from ``1 - alpha`` (agents of unequal noise, few
-      trajectories), so a seed reused across calibrations voids it. Derive ``seed`` from the
-      run's seed sequence, as the studies do (``PaperStudyConfig.seeds()["calibrate"]``).
+    * ``"horizon"``: ``R = sup_{t,n,j,c} |e_{t,n,j,c}| / s_{j,c}``; every agent in its ``k`` boxes
+      from every window of the episode with probability ``>= 1 - alpha`` (``"horizon_episode"``).
+    * ``"horizon_agent"``: per episode ``i`` the score of one window ``t_i < min(L_i, T)`` and one
+      agent drawn uniformly (``seed``, required: the guarantee is marginal over the draws, so
+      derive it from the run's seed); a pair drawn the same way in a new episode is in its ``k``
+      boxes with probability ``>= 1 - alpha`` (``"horizon_agent"``).
+    * ``weighting="length"`` (``"horizon_agent"`` only): conformal risk control over every live
+      (window, agent) pair; the expected fraction of pairs covered is ``>= 1 - alpha``
+      (``"horizon_pooled"``); ``episodes`` the calibration episodes, ``max_weight`` the most
+      pairs one episode can hold.
 
-    ``weighting="length"`` (``"horizon_agent"`` only) calibrates for the *pooled* event, the
-    fraction of all (step, agent) pairs covered (event ``"horizon_pooled"``), in which long
-    episodes count more: the scores are every pair of every calibration episode (``W_i N`` of
-    episode ``i``, ``W_i = min(L_i, T - k + 1)`` windows) and ``q`` is the smallest with
-    ``#{pairs <= q} >= (1 - alpha)(#pairs + B)``, ``B = (T - k + 1) N`` the most pairs one
-    episode can have. This is conformal risk control (Angelopoulos et al. 2022) with the
-    per-episode loss ``misses_i(q) - alpha W_i N`` (non-increasing in ``q``, at most
-    ``(1 - alpha) B``), whose guarantee ``E[misses] <= alpha E[W N]`` says the expected pooled
-    coverage is ``>= 1 - alpha``. Unlike one draw per episode weighed by its length, it uses
-    every window, so its quantile varies little between calibration sets. ``episodes``: the
-    number of calibration episodes. The default (``"episode"``) bounds one uniformly drawn pair
-    per episode.
+    ``lengths: (K,)``, the steps before each episode finished, limit the windows counted. The
+    derivations, and what each event does not promise: docs/guarantees.md ("The multi-step
+    scores"). Errors: :class:`sparc.errors.ConfigTypeError` without ``seed`` for
+    ``"horizon_agent"``, :class:`sparc.errors.ConfigError` for a weighting the score does not
+    take, :class:`sparc.errors.ShapeError` for residuals of another shape.
     """
 
     SCORES = ("horizon", "horizon_agent")
