@@ -152,3 +152,24 @@ def test_no_import_circle_in_the_package():
         graph[name] = {m for m in imported if m in MODULES and m not in (name, "sparc")}
     assert _cycles(graph) == []
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]  # the check itself
+
+
+def _duplicate_blocks(root: Path) -> str:
+    """pylint's ``duplicate-code`` report (R0801) on ``root``: blocks of six or more lines repeated,
+    imports, docstrings and comments aside."""
+    out = subprocess.run([sys.executable, "-m", "pylint", "--disable=all", "--enable=duplicate-code",
+                          "--min-similarity-lines=6", "--ignore-imports=yes", "--ignore-docstrings=yes",
+                          "--ignore-comments=yes", "--score=no", str(root)], capture_output=True, text=True)
+    if out.returncode not in (0, 8):  # 8: a refactor message was issued
+        raise RuntimeError(f"pylint failed ({out.returncode}): {out.stderr[-2000:]}")
+    return out.stdout
+
+
+def test_no_block_of_six_lines_is_repeated_in_the_package(tmp_path):
+    """One concept, one place: no six lines written twice in ``src/sparc`` (the check finds a
+    copy it is shown)."""
+    assert "R0801" not in _duplicate_blocks(PKG), _duplicate_blocks(PKG)
+    body = "".join(f"    total = total * {i} + x - {i}\n" for i in range(8))
+    for name in ("a", "b"):
+        (tmp_path / f"{name}.py").write_text(f"def {name}(x):\n    total = 0\n{body}    return total\n")
+    assert "R0801" in _duplicate_blocks(tmp_path)
