@@ -616,7 +616,9 @@ def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agent
     v[80:100] = 0.0                                  # pedestrians at rest
     model = SocialForcePedestrian(config)
     f_veh = vehicle_force(p, v_car, y, v, config=config)
-    length = lambda x: np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])  # the kernels' norm
+    def length(x):  # the kernels' norm
+        return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
+
     norm = length(f_veh)
     f_des, f_ped = destination_force(y, v, norm, config=config), pedestrian_force(y, v, config=config)
     v_lim, a_lim = motion_limits(sparseness(y, v, config=config), norm, config=config)

@@ -11,7 +11,6 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sparc._io import class_parameters, describe
 from sparc._validation import as_array, check_alpha, check_positive
 from sparc.conformal import ConformalCalibrator
 from sparc.errors import ConfigError
