@@ -23,12 +23,13 @@ from scipy.stats import norm
 
 from sparc._validation import as_array, check_alpha, check_positive, check_positive_int
 from sparc.closed_loop import RecalibrationResult, closed_loop_residuals, recalibrate, relative_change
-from sparc.conformal import BoxRegion, ConformalCalibrator, check_residuals, conformal_quantile, conformal_rank
+from sparc.conformal import ConformalCalibrator, check_residuals, conformal_quantile, conformal_rank
 from sparc.control import Action, Controller, Observation, SPARCController
-from sparc.errors import IncorrectOrderError, ShapeError
+from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, ShapeError
 from sparc.mlp import TrainConfig, TrainResult, train_mlp
 from sparc.models.pedestrians import CoupledGaussianPedestrian
 from sparc.prediction import Predictor
+from sparc.regions import BoxRegion
 from sparc.safety import SafetyFilter
 
 __all__ = [
@@ -68,7 +69,7 @@ class DecoupledPredictor:
 
     def __init__(self, base: Predictor):
         if not isinstance(base, Predictor):
-            raise TypeError(f"base must be a Predictor (history, predict); got {type(base).__name__}")
+            raise ConfigTypeError(f"base must be a Predictor (history, predict); got {type(base).__name__}")
         self.base = base
         self.history = base.history
 
@@ -110,7 +111,7 @@ class DecoupledController(SPARCController):
     def __init__(self, predictor: DecoupledPredictor, calibrator: ConformalCalibrator, alpha: float,
                  safety_filter: SafetyFilter, dt: float):
         if not isinstance(predictor, DecoupledPredictor):
-            raise TypeError(f"predictor must be a DecoupledPredictor; got {type(predictor).__name__}")
+            raise ConfigTypeError(f"predictor must be a DecoupledPredictor; got {type(predictor).__name__}")
         alpha = check_alpha(alpha)
         super().__init__(predictor, calibrator.radius(alpha), safety_filter, dt, name="decoupled",
                          score=calibrator.score, alpha=alpha, event=calibrator.event)
@@ -131,7 +132,7 @@ def pedestrian_speed_bound(agent: CoupledGaussianPedestrian, k: float) -> np.nda
     [4.8, 9.4]
     """
     if not isinstance(agent, CoupledGaussianPedestrian):
-        raise TypeError(f"agent must be a CoupledGaussianPedestrian (its mean bound is derived from its "
+        raise ConfigTypeError(f"agent must be a CoupledGaussianPedestrian (its mean bound is derived from its "
                         f"equations); got {type(agent).__name__}")
     k = check_positive(k, "k", allow_zero=True)
     c = agent.config
@@ -168,7 +169,7 @@ class ReachableSetController(Controller):
     def __init__(self, v_max, safety_filter: SafetyFilter, dt: float):
         self.v_max = as_array(v_max, "v_max", shape=(2,))
         if np.any(self.v_max < 0):
-            raise ValueError(f"v_max must be >= 0 per axis; got {self.v_max}")
+            raise ConfigError(f"v_max must be >= 0 per axis; got {self.v_max}")
         self.filter = safety_filter
         self.dt = check_positive(dt, "dt")
 
@@ -194,9 +195,9 @@ def step_scores(residuals: np.ndarray, score: str, scales: np.ndarray | None = N
         return e.max(axis=2)
     if score == "joint":
         if scales is None:
-            raise ValueError("the joint score needs the scales s_j fixed by fit; got None")
+            raise ConfigError("the joint score needs the scales s_j fixed by fit; got None")
         return (e / scales).max(axis=(2, 3))
-    raise ValueError(f"unknown score {score!r}; choose one of 'paper', 'joint'")
+    raise ConfigError(f"unknown score {score!r}; choose one of 'paper', 'joint'")
 
 
 def _checked(calibrator: ConformalCalibrator, residuals) -> np.ndarray:
@@ -241,7 +242,7 @@ class StepIndexCalibrator(ConformalCalibrator):
         if t is None:
             return table
         if isinstance(t, bool) or not isinstance(t, (int, np.integer)) or not 0 <= t < steps:
-            raise ValueError(f"step index t must be an integer in [0, {steps - 1}] (the calibrated steps); got {t!r}")
+            raise ConfigError(f"step index t must be an integer in [0, {steps - 1}] (the calibrated steps); got {t!r}")
         return table[t]
 
     def predict_region(self, position, velocity, dt: float, alpha: float, t: int = 0) -> BoxRegion:
@@ -320,7 +321,7 @@ class StepIndexSPARC(_BoxFilterController):
 
     def _radius(self, obs):
         if not 0 <= obs.t < len(self.radii):
-            raise ValueError(f"step index t must be in [0, {len(self.radii) - 1}] (the calibrated steps); got {obs.t}")
+            raise ConfigError(f"step index t must be in [0, {len(self.radii) - 1}] (the calibrated steps); got {obs.t}")
         return self.radii[obs.t]
 
 
@@ -388,7 +389,7 @@ class ACIController(_BoxFilterController):
         super().__init__(predictor, safety_filter, dt, score=calibrator.score, alpha=alpha)
         self.eta = check_positive(eta, "eta")
         if isinstance(calibrator, StepIndexCalibrator):
-            raise TypeError("ACI needs one score per calibration trajectory (a trajectory-level or "
+            raise ConfigTypeError("ACI needs one score per calibration trajectory (a trajectory-level or "
                             "OneStepCalibrator); got a StepIndexCalibrator")
         if calibrator.scores is None:
             raise IncorrectOrderError("Incorrect method order: call conformalize before building an ACIController.")
@@ -405,7 +406,7 @@ class ACIController(_BoxFilterController):
 
     def _radius(self, obs):
         if self.alpha_t is None or len(self.alpha_t) != len(obs.x):
-            raise ValueError(f"ACIController.reset(batch) must be called for this batch of {len(obs.x)} episodes "
+            raise ConfigError(f"ACIController.reset(batch) must be called for this batch of {len(obs.x)} episodes "
                              f"before act; got state for {None if self.alpha_t is None else len(self.alpha_t)}")
         return aci_radius(self.sorted_scores, self.scales, self.alpha_t)[:, None, :]
 
