@@ -51,7 +51,8 @@ def clarabel_qp(u_ref, A, b, u_min, u_max):
         result = clarabel.DefaultSolver(P, -2.0 * u_ref[i], G, h, cone, settings).solve()
         if result.status in (clarabel.SolverStatus.Solved, clarabel.SolverStatus.AlmostSolved):
             u[i], solved[i] = result.x, True
-        elif result.status not in (clarabel.SolverStatus.PrimalInfeasible, clarabel.SolverStatus.AlmostPrimalInfeasible):
+        elif result.status not in (clarabel.SolverStatus.PrimalInfeasible,
+                                   clarabel.SolverStatus.AlmostPrimalInfeasible):
             raise RuntimeError(f"Clarabel returned {result.status} on instance {i}")
     return u, solved
 

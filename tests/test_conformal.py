@@ -9,8 +9,8 @@ from sparc.errors import IncorrectOrderError, ShapeError
 from sparc.regions import BoxRegion
 
 
-@pytest.mark.parametrize("n, alpha, k", [(9, 0.1, 9), (19, 0.15, 17), (99, 0.05, 95), (999, 0.15, 850), (1000, 0.15, 851),
-                                         (10, 0.5, 6), (1, 0.5, 1), (0, 0.5, 1)])
+@pytest.mark.parametrize("n, alpha, k", [(9, 0.1, 9), (19, 0.15, 17), (99, 0.05, 95), (999, 0.15, 850),
+                                         (1000, 0.15, 851), (10, 0.5, 6), (1, 0.5, 1), (0, 0.5, 1)])
 def test_rank_is_exact(n, alpha, k):
     assert conformal_rank(n, alpha) == k
 
@@ -44,7 +44,8 @@ def test_rank_tiny_alpha_gives_infinite_region():
 
 @pytest.mark.parametrize("alpha", [0, 1, -0.1, 1.5, float("nan"), "0.1", None, True])
 def test_alpha_outside_open_interval(alpha):
-    with pytest.raises(ValueError, match=re.escape(f"alpha must be a number in the open interval (0, 1); got {alpha!r}")):
+    with pytest.raises(ValueError,
+                       match=re.escape(f"alpha must be a number in the open interval (0, 1); got {alpha!r}")):
         conformal_rank(10, alpha)
 
 
@@ -61,11 +62,13 @@ def test_quantile_errors():
 
 def test_calibrator_stage_order_and_shapes():
     cal = ConformalCalibrator("joint")
-    with pytest.raises(IncorrectOrderError, match=re.escape("Incorrect method order: call conformalize before radius.")):
+    with pytest.raises(IncorrectOrderError,
+                       match=re.escape("Incorrect method order: call conformalize before radius.")):
         cal.radius(0.1)
     with pytest.raises(IncorrectOrderError, match="call fit before conformalize"):
         cal.conformalize(np.ones((3, 4, 1, 2)))
-    with pytest.raises(ShapeError, match=re.escape("train_residuals must have shape (trajectories >= 1, steps >= 1, N, 2); got (0, 4, 1, 2)")):
+    with pytest.raises(ShapeError, match=re.escape("train_residuals must have shape "
+                                                   "(trajectories >= 1, steps >= 1, N, 2); got (0, 4, 1, 2)")):
         cal.fit(np.ones((0, 4, 1, 2)))
     with pytest.raises(ValueError, match="unknown score 'box'"):
         ConformalCalibrator("box")
@@ -173,7 +176,8 @@ def test_box_distance_is_numpys_to_the_last_bit():
     on the edge, 1 ulp off it, on the axes through the box (where hypot is skipped), infinite and
     empty boxes, NaN, signed zeros against zero bounds (clip's tie: the sign of the gradient)."""
     rng = np.random.default_rng(44)
-    centre = rng.choice([-1.0, 0.0, -0.0, 2.5], (4000, 3, 2)) + rng.normal(size=(4000, 3, 2)) * (rng.random((4000, 3, 1)) < .5)
+    centre = (rng.choice([-1.0, 0.0, -0.0, 2.5], (4000, 3, 2))
+              + rng.normal(size=(4000, 3, 2)) * (rng.random((4000, 3, 1)) < .5))
     half = rng.choice([0.0, 0.5, 1.0, np.inf], (4000, 3, 2))
     region = BoxRegion(centre, half)
     for p in (rng.normal(scale=3, size=(4000, 2)), rng.choice([-1.5, -1.0, -0.0, 0.0, 1.0, 3.5, np.nan], (4000, 3, 2)),
@@ -186,7 +190,8 @@ def test_box_distance_is_numpys_to_the_last_bit():
         want_grad = diff / np.where(want_d > 0, want_d, 1.0)[..., None]
         np.testing.assert_array_equal(region.contains(p), np.all((q >= region.lower) & (q <= region.upper), axis=-1))
         for a, b in ((d, want_d), (grad, want_grad)):
-            np.testing.assert_array_equal(_bits(np.where(np.isnan(a), np.nan, a)), _bits(np.where(np.isnan(b), np.nan, b)))
+            np.testing.assert_array_equal(_bits(np.where(np.isnan(a), np.nan, a)),
+                                          _bits(np.where(np.isnan(b), np.nan, b)))
     with pytest.raises(ShapeError, match=r"points must be \(batch, 2\) or \(batch, N, 2\) for boxes of centre"):
         region.distance(np.zeros((4000, 2, 2)))
 

@@ -28,7 +28,8 @@ EXPECTED_WARNINGS = ("we recommend using a symmetric and normalized space",
 
 def _sparc(scenario, sigmas=2.0):
     filt = SafetyFilter(system=scenario.system, d_safe=scenario.d_safe, gamma=1.0)
-    return SPARCController(OraclePredictor(scenario.agent), sigmas * np.asarray(scenario.pedestrian.sigma), filt, scenario.dt)
+    return SPARCController(OraclePredictor(scenario.agent), sigmas * np.asarray(scenario.pedestrian.sigma), filt,
+                           scenario.dt)
 
 
 class _Still:
@@ -158,8 +159,9 @@ def test_wrapper_cuts_the_collisions_of_a_reckless_policy():
     episodes; at 15 m/s the vehicle is usually past before the pedestrian arrives), over 200 episodes."""
     scenario = CrosswalkScenario()
     collisions = {}
-    for name, env in (("raw", CrosswalkEnv(scenario)), ("filtered", SafetyFilterWrapper(CrosswalkEnv(scenario), _sparc(scenario),
-                                                                                          state=CrosswalkEnv.sparc_state))):
+    for name, env in (("raw", CrosswalkEnv(scenario)),
+                      ("filtered", SafetyFilterWrapper(CrosswalkEnv(scenario), _sparc(scenario),
+                                                       state=CrosswalkEnv.sparc_state))):
         collisions[name] = 0
         for episode in range(200):
             env.reset(seed=episode)
@@ -176,7 +178,8 @@ def test_wrapper_refuses_what_it_cannot_use():
     state = CrosswalkEnv.sparc_state
     with pytest.raises(TypeError, match=re.escape("give system=: CartPoleEnv has no attribute 'system'")):
         SafetyFilterWrapper(gym.make("CartPole-v1"), ReferenceController(), state=state)
-    with pytest.raises(TypeError, match=re.escape("controller must be a sparc.control.Controller; got OraclePredictor")):
+    with pytest.raises(TypeError,
+                       match=re.escape("controller must be a sparc.control.Controller; got OraclePredictor")):
         SafetyFilterWrapper(CrosswalkEnv(), OraclePredictor(None), state=state)
     with pytest.raises(TypeError, match=re.escape("state must be a callable (env, observation) -> (x, y); got int")):
         SafetyFilterWrapper(CrosswalkEnv(), ReferenceController(), state=3)
@@ -225,7 +228,8 @@ def test_the_wrapper_records_its_arguments_so_the_spec_makes_it_again():
                                   state=CrosswalkEnv.sparc_state)
         (spec,) = env.spec.additional_wrappers
         assert spec.name == "SafetyFilterWrapper" and spec.entry_point == "sparc.wrappers:SafetyFilterWrapper"
-        assert set(spec.kwargs) == {"controller", "state", "system"} and spec.kwargs["state"] is CrosswalkEnv.sparc_state
+        assert (set(spec.kwargs) == {"controller", "state", "system"}
+                and spec.kwargs["state"] is CrosswalkEnv.sparc_state)
         again = gym.make(env.spec)
         assert isinstance(again, SafetyFilterWrapper) and isinstance(again.controller, ReferenceController)
         again.reset(seed=0)

@@ -34,7 +34,8 @@ class _Corrupting(SPARCController):
 
     def act(self, obs):
         if obs.t % 2:
-            changes = {"u_ref": obs.u_ref.copy()} if self.field == "u_ref" else {"y": obs.y.copy(), "window": obs.window.copy()}
+            changes = ({"u_ref": obs.u_ref.copy()} if self.field == "u_ref"
+                       else {"y": obs.y.copy(), "window": obs.window.copy()})
             if self.field == "u_ref":
                 changes["u_ref"][::3] = np.inf
             else:  # the pedestrian's observation is missing for this step

@@ -70,7 +70,8 @@ def test_closest_allowed_matches_brute_force():
 
 def _crossing(box_x, box_y=0.0, half=(0.0, 0.0), lead=1.0, d_safe=2.0, u_ref=15.0, **kw):
     filt = PathFilter(system=RoadVehicle1D(lane_y=0.0), d_safe=d_safe, **kw)
-    centre = np.array([[[x, y] for x, y in zip(np.atleast_1d(box_x), np.broadcast_to(box_y, np.shape(np.atleast_1d(box_x))))]])
+    centre = np.array([[[x, y] for x, y in zip(np.atleast_1d(box_x),
+                                               np.broadcast_to(box_y, np.shape(np.atleast_1d(box_x))))]])
     lead = np.broadcast_to(lead, centre.shape[1]).astype(float)
     return filt(np.zeros((1, 1)), np.array([[u_ref]]), BoxRegion(centre, np.array(half)), lead)
 

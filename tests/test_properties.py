@@ -64,7 +64,8 @@ def test_filter_output_respects_bounds_and_constraint_when_feasible(args):
 
 
 @settings(max_examples=300, deadline=None)
-@given(arrays(np.float64, (6, 1), elements=st.floats(-20, 20)), arrays(np.float64, (6, 3, 1), elements=st.floats(-5, 5)),
+@given(arrays(np.float64, (6, 1), elements=st.floats(-20, 20)),
+       arrays(np.float64, (6, 3, 1), elements=st.floats(-5, 5)),
        arrays(np.float64, (6, 3), elements=st.floats(-30, 30)))
 def test_one_input_several_constraints(u_ref, A, b):
     lo, hi = np.array([0.0]), np.array([15.0])

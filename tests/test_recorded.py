@@ -63,7 +63,8 @@ def linear_clip(tmp_path, psi=-0.5, speed=2.0):
 
 
 def synthetic_citr(root: Path, clips_per_group=4, peds=4, frames=150, seed=0, fps=CITR_FPS):
-    """Clips in two scenario folders, recorded at ``fps``: pedestrians slow down when the vehicle is near, plus noise."""
+    """Clips in two scenario folders, recorded at ``fps``: pedestrians slow down when the vehicle is near,
+    plus noise."""
     rng = np.random.default_rng(seed)
     for g in ("grp_a", "grp_b"):
         for c in range(clips_per_group):

@@ -119,9 +119,11 @@ def test_filter_at_a_box_corner_with_zero_margin_stops():
 
 
 def test_qp_shape_errors():
-    with pytest.raises(ShapeError, match=re.escape("u_ref must be (batch, m) = (3, 2) and b (batch, K) = (3, 1); got (3, 1) and (3, 1)")):
+    with pytest.raises(ShapeError, match=re.escape("u_ref must be (batch, m) = (3, 2) and b (batch, K) = (3, 1); "
+                                                   "got (3, 1) and (3, 1)")):
         solve_cbf_qp(np.zeros((3, 1)), np.zeros((3, 1, 2)), np.zeros((3, 1)), np.zeros(1), np.ones(1))
-    with pytest.raises(ValueError, match=re.escape("the exact solver handles one constraint or one input; got K=2 constraints and m=2 inputs")):
+    with pytest.raises(ValueError, match=re.escape("the exact solver handles one constraint or one input; "
+                                                   "got K=2 constraints and m=2 inputs")):
         solve_cbf_qp(np.zeros((3, 2)), np.zeros((3, 2, 2)), np.zeros((3, 2)), np.zeros(2), np.ones(2))
 
 
@@ -377,7 +379,8 @@ class _Unicycle(ControlAffineSystem):
 
     def g(self, x):
         c, s = np.cos(x[:, 2]), np.sin(x[:, 2])
-        return np.stack([c, np.zeros_like(c), s, np.zeros_like(c), np.zeros_like(c), np.ones_like(c)], -1).reshape(-1, 3, 2)
+        return np.stack([c, np.zeros_like(c), s, np.zeros_like(c), np.zeros_like(c), np.ones_like(c)],
+                        -1).reshape(-1, 3, 2)
 
     def f(self, x):
         return 0.3 * np.tanh(x)  # a drift, so that Lf h is not zero

@@ -440,7 +440,8 @@ def test_compiled_tally_counts_motion_as_numpy():
     rng = np.random.default_rng(8)
     batch, agents = 5000, 3
     tally = EpisodeTally(batch, agents, stopped_speed=0.5)
-    step, stopped, speed_sum, live_steps = np.full(batch, -1), np.zeros(batch, bool), np.zeros(batch), np.zeros(batch, int)
+    step, stopped, speed_sum, live_steps = (np.full(batch, -1), np.zeros(batch, bool), np.zeros(batch),
+                                            np.zeros(batch, int))
     death = rng.integers(0, 40, batch)
     for t in range(40):
         live = t < death
@@ -456,7 +457,8 @@ def test_compiled_tally_counts_motion_as_numpy():
         live_steps += live
     np.testing.assert_array_equal(tally.collision_step, step)
     np.testing.assert_array_equal(tally.stopped, stopped)
-    bits = [np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (tally.speed_sum, speed_sum)]  # a NaN's sign apart
+    # a NaN's sign apart
+    bits = [np.where(np.isnan(a), np.nan, a).view(np.uint64) for a in (tally.speed_sum, speed_sum)]
     np.testing.assert_array_equal(*bits)
     assert np.isnan(speed_sum).any() and np.isfinite(speed_sum).any()
     np.testing.assert_array_equal(tally.live_steps, live_steps)
@@ -498,7 +500,8 @@ def test_compiled_pedestrian_mean_is_the_numpy_formula():
         near = np.exp(np.hypot(rel_x, rel_y) * (-1.0 / c.personal_space))
         e = (y[..., 0] - ped.crosswalk_centre) * (2.0 / ped.crosswalk_width)
         out = np.empty(y.shape)
-        out[..., 0] = (c.evade_speed * tau + c.keep_away_speed * near) * np.tanh(rel_x) - c.centre_speed * np.tanh(e * e * e)
+        out[..., 0] = ((c.evade_speed * tau + c.keep_away_speed * near) * np.tanh(rel_x)
+                       - c.centre_speed * np.tanh(e * e * e))
         out[..., 1] = (c.crossing_direction * c.walk_speed) * (1.0 - c.slow_down * tau)
         return out
 

@@ -268,8 +268,9 @@ def describe(obj, _path: tuple = ()):
     method's body or a function's changes no description.
 
     >>> from sparc.models.vehicles import RoadVehicle1D
-    >>> describe(RoadVehicle1D(speed_max=10.0))
-    {'class': 'sparc.models.vehicles.RoadVehicle1D', 'lane_y': 12.5, 'speed_min': 0.0, 'speed_max': 10.0, 'state_dim': 1}
+    >>> describe(RoadVehicle1D(speed_max=10.0))  # doctest: +NORMALIZE_WHITESPACE
+    {'class': 'sparc.models.vehicles.RoadVehicle1D', 'lane_y': 12.5, 'speed_min': 0.0, 'speed_max': 10.0,
+     'state_dim': 1}
     """
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj

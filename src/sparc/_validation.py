@@ -29,7 +29,8 @@ def as_array(value, name: str, *, ndim: int | None = None, shape: tuple | None =
         raise ConfigTypeError(f"{name} must be numeric array-like; got {type(value).__name__}") from exc
     if ndim is not None and arr.ndim != ndim:
         raise ShapeError(f"{name} must have {ndim} dimensions; got shape {arr.shape}")
-    if shape is not None and (arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape))):
+    if shape is not None and (arr.ndim != len(shape)
+                              or any(s is not None and s != a for s, a in zip(shape, arr.shape))):
         expected = "(" + ", ".join("any" if s is None else str(s) for s in shape) + ")"
         raise ShapeError(f"{name} must have shape {expected}; got {arr.shape}")
     if finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):

@@ -30,7 +30,8 @@ _RTOL, _ATOL = 1e-4, 1e-5
 def _require(obj, label: str, attributes: tuple[str, ...], hint: str) -> None:
     for attr in attributes:
         if not hasattr(obj, attr):
-            raise ConfigTypeError(f"{label} must have the attribute {attr!r} ({hint}); got {type(obj).__name__} without it")
+            raise ConfigTypeError(f"{label} must have the attribute {attr!r} ({hint}); "
+                                  f"got {type(obj).__name__} without it")
 
 
 def _output(label: str, value, symbol: str, shape: tuple) -> np.ndarray:

@@ -87,10 +87,11 @@ class ClosedLoopConfig:
     common random numbers make ``T`` deterministic); ``certify_trajectories``: fresh rollouts of
     the final controller (another seed); ``tol``: relative stopping tolerance, or None for the
     quantile's sampling spread (:func:`quantile_spread`); ``update``: ``"secant"``, ``"damped"``
-    or ``"plain"``, ``beta`` the damping (of the first step for ``"secant"``); ``weighting``: ``"length"`` calibrates the ``"horizon_agent"`` score
-    for the pooled (step, agent) event (:class:`sparc.conformal.HorizonCalibrator`), ``"episode"``
-    for one drawn pair per episode; ``robust``: deploy the radius at ``1 - alpha + eps`` at every
-    iteration (see the module docstring); ``seed``: of the rollouts.
+    or ``"plain"``, ``beta`` the damping (of the first step for ``"secant"``); ``weighting``:
+    ``"length"`` calibrates the ``"horizon_agent"`` score for the pooled (step, agent) event
+    (:class:`sparc.conformal.HorizonCalibrator`), ``"episode"`` for one drawn pair per episode;
+    ``robust``: deploy the radius at ``1 - alpha + eps`` at every iteration (see the module
+    docstring); ``seed``: of the rollouts.
     """
 
     trajectories: int = 1_000

@@ -119,7 +119,8 @@ def weighted_conformal_quantile(scores, weights, alpha: float, test_weight: floa
     target distribution to the calibration one, this is weighted conformal prediction (Tibshirani
     et al. 2019); unit weights over the pooled (step, agent) pairs with ``test_weight`` the most
     pairs of one episode is conformal risk control of the pooled miss rate
-    (:class:`HorizonCalibrator` ``weighting="length"``). Equal weights and ``test_weight = 1`` give :func:`conformal_quantile`.
+    (:class:`HorizonCalibrator` ``weighting="length"``). Equal weights and ``test_weight = 1`` give
+    :func:`conformal_quantile`.
 
     >>> float(weighted_conformal_quantile(np.arange(1.0, 10.0), np.ones(9), 0.1, 1.0))
     9.0
@@ -283,7 +284,8 @@ class HorizonCalibrator(ConformalCalibrator):
     def _check(residuals, name):
         residuals = as_array(residuals, name, ndim=5)
         if residuals.shape[-1] != 2 or 0 in residuals.shape:
-            raise ShapeError(f"{name} must have shape (trajectories, steps, N, k, 2), none empty; got {residuals.shape}")
+            raise ShapeError(f"{name} must have shape (trajectories, steps, N, k, 2), none empty; "
+                             f"got {residuals.shape}")
         return residuals
 
     def fit(self, train_residuals) -> HorizonCalibrator:

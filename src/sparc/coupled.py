@@ -234,7 +234,8 @@ class CoupledPredictor(nn.Module):
         return out
 
     def set_gate(self, d_star, fallback: "CoupledPredictor") -> "CoupledPredictor":
-        """Use ``fallback`` (the vehicle-free model) at horizon ``j`` beyond ``d_star[j]`` m: ``d_star: (k,)`` or scalar."""
+        """Use ``fallback`` (the vehicle-free model) at horizon ``j`` beyond ``d_star[j]`` m:
+        ``d_star: (k,)`` or scalar."""
         d_star = np.broadcast_to(np.asarray(d_star, dtype=float), (self.horizon,)).copy()
         if not np.all(d_star >= 0):
             raise ConfigError(f"d_star must be distances >= 0 (inf allowed), one per horizon; got {d_star}")

@@ -64,7 +64,8 @@ class EpisodeSummary:
 
     @staticmethod
     def concatenate(parts: list["EpisodeSummary"]) -> "EpisodeSummary":
-        return EpisodeSummary(*(np.concatenate([getattr(p, f) for p in parts]) for f in EpisodeSummary.__dataclass_fields__))
+        return EpisodeSummary(*(np.concatenate([getattr(p, f) for p in parts])
+                                for f in EpisodeSummary.__dataclass_fields__))
 
 
 class EpisodeTally:
@@ -96,7 +97,8 @@ class EpisodeTally:
         """``rows``: the episodes the action's region, filter and horizon region cover (sorted
         indices, every live one among them; None: all)."""
         batch, velocity = len(self.collision_step), np.asarray(velocity, dtype=float)
-        if np.shape(live) != (batch,) or velocity.shape != (batch, 2) or np.ndim(collided) != 2 or len(collided) != batch:
+        if (np.shape(live) != (batch,) or velocity.shape != (batch, 2)
+                or np.ndim(collided) != 2 or len(collided) != batch):
             raise ShapeError(f"a tally of {batch} episodes needs live ({batch},), velocity ({batch}, 2) and collided "
                              f"({batch}, N); got {np.shape(live)}, {velocity.shape} and {np.shape(collided)}")
         new = np.empty(batch, bool)

@@ -125,13 +125,15 @@ class ConformalTestMartingale:
         return self.alarm
 
     def update_many(self, scores) -> int | None:
-        """:meth:`update` on each of ``scores: (m,)`` in order; the number of live scores at the first alarm, or None."""
+        """:meth:`update` on each of ``scores: (m,)`` in order; the number of live scores at the first
+        alarm, or None."""
         for s in as_array(scores, "scores", ndim=1):
             self.update(s)
         return self.alarm_at
 
 
-def first_alarm(reference, stream, *, delta: float = 0.01, betting: str = "power", seed: int | None = None) -> int | None:
+def first_alarm(reference, stream, *, delta: float = 0.01, betting: str = "power",
+                seed: int | None = None) -> int | None:
     """Episodes of ``stream: (m,)`` until :class:`ConformalTestMartingale` on ``reference`` first alarms, or None."""
     monitor = ConformalTestMartingale(reference, delta=delta, betting=betting, seed=seed)
     for i, s in enumerate(as_array(stream, "stream", ndim=1)):

@@ -431,7 +431,8 @@ def _build_clip(name: str, group: str, files: tuple[str, ...], peds: dict, vehic
         pieces = resample(frames / fps, pos, dt=dt, t0=t0, max_gap=max_gap)
         empty += len(_cuts(frames / fps, max_gap)) + 1 - len(pieces)
         for piece, (k, p) in enumerate(pieces):
-            context = np.stack([[g.get(kk, missing) for g in grids] for kk in k.tolist()]).reshape(len(k), len(grids), 6)
+            context = np.stack([[g.get(kk, missing) for g in grids]
+                                for kk in k.tolist()]).reshape(len(k), len(grids), 6)
             context[..., 4] = _wrap(context[..., 4])
             tracks.append(Track(name, ped_id, piece, k, t0 + k * dt, p, context))
     if empty:
@@ -567,11 +568,11 @@ def split_by_clip(data: RecordedData, fractions: dict[str, float], *, seed: int 
     Stratified by :attr:`Clip.group`: the clips of each group are shuffled (``seed``) and the groups
     dealt in turn, one stream across groups, each clip to the split furthest below its share:
     clip ``i`` (0-based, over all groups) goes to the split ``n`` with the largest
-    ``f_n (i + 1) - count_n`` (ties to the one with fewer clips, then to the first named). So a group of one or two clips still goes
-    where the running shares need it, every split draws from every group large enough to reach
-    it, and each split receives ``round(f_n N)`` clips up to one. No clip's frames are ever in two
-    splits. A split that would receive no clip (``f_n N`` too small) raises a ``ValueError``
-    naming it, the clip count and the fractions.
+    ``f_n (i + 1) - count_n`` (ties to the one with fewer clips, then to the first named). So a group
+    of one or two clips still goes where the running shares need it, every split draws from every
+    group large enough to reach it, and each split receives ``round(f_n N)`` clips up to one. No
+    clip's frames are ever in two splits. A split that would receive no clip (``f_n N`` too small)
+    raises a ``ValueError`` naming it, the clip count and the fractions.
     """
     names = list(fractions)
     values = [check_positive(fractions[n], f"fraction {n!r}") for n in names]

@@ -655,7 +655,8 @@ def _slab(r, w, extent):
 
 @kernel
 def _interval(rx, ry, wx, wy, hx, hy, d):
-    """``(lo, hi)`` of :func:`excluded_interval` for one box: ``r = q - centre``, ``w``, half-widths ``h``, margin ``d``."""
+    """``(lo, hi)`` of :func:`excluded_interval` for one box: ``r = q - centre``, ``w``, half-widths
+    ``h``, margin ``d``."""
     lo, hi = np.inf, -np.inf
     for ex, ey in ((hx + d, hy), (hx, hy + d)):  # the two widened boxes
         ay, by = _slab(ry, wy, ey)

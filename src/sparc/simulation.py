@@ -86,7 +86,8 @@ class Trajectories:
 
     @staticmethod
     def concatenate(parts: list["Trajectories"]) -> "Trajectories":
-        return Trajectories(*(np.concatenate([getattr(p, f) for p in parts]) for f in Trajectories.__dataclass_fields__))
+        return Trajectories(*(np.concatenate([getattr(p, f) for p in parts])
+                              for f in Trajectories.__dataclass_fields__))
 
 
 @dataclass
@@ -148,7 +149,8 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
         if progress is not None:
             progress.update(batch)
         if np.all(first_dead <= t + 1) and not tally.open_windows():
-            break  # nothing more can count (no live step's k-step window is open): later steps are the final state, held
+            # nothing more can count (no live step's k-step window is open): later steps are the final state, held
+            break
     if rec is not None:
         rec.hold(t + 1, p, v, y, action.u, tally.live_steps)
     return tally.summary(), None if rec is None else rec.trajectories

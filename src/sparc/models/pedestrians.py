@@ -134,7 +134,8 @@ def _mean_from(v, speed_scale, tanh_of, exp_of, evade, keep_away, centre_speed, 
         speed = 1.0 if 1.0 < speed else 0.0 if 0.0 > speed else speed  # np.clip(speed, 0.0, 1.0)
         for i in range(out.shape[1]):
             tau = speed * (0.5 + 0.5 * tanh_of[0, b, i]) * exp_of[0, b, i]
-            out[b, i, 0] = (evade * tau + keep_away * exp_of[1, b, i]) * tanh_of[1, b, i] - centre_speed * tanh_of[2, b, i]
+            out[b, i, 0] = ((evade * tau + keep_away * exp_of[1, b, i]) * tanh_of[1, b, i]
+                            - centre_speed * tanh_of[2, b, i])
             out[b, i, 1] = walk * (1.0 - slow_down * tau)
 
 

@@ -618,7 +618,8 @@ class _Scratch:
 
 
 def _empty_forces(batch: int, agents: int) -> SocialForces:
-    return SocialForces(*(np.empty((batch, agents, 2)) for _ in range(3)), *(np.empty((batch, agents)) for _ in range(2)))
+    return SocialForces(*(np.empty((batch, agents, 2)) for _ in range(3)),
+                        *(np.empty((batch, agents)) for _ in range(2)))
 
 
 def _cos_fov(c) -> float:

@@ -8,8 +8,8 @@ import numpy as np
 
 from sparc._io import atomic_write_bytes
 
-__all__ = ["pyplot", "save_figure", "plot_scenario_map", "plot_score_histograms", "plot_prediction_vs_speed", "plot_collision_vs_alpha",
-           "plot_training", "animate_episodes", "write_study_figures"]
+__all__ = ["pyplot", "save_figure", "plot_scenario_map", "plot_score_histograms", "plot_prediction_vs_speed",
+           "plot_collision_vs_alpha", "plot_training", "animate_episodes", "write_study_figures"]
 
 
 def pyplot():
