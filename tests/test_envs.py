@@ -3,12 +3,11 @@ import subprocess
 import sys
 import warnings
 
+import gymnasium as gym
 import numpy as np
 import pytest
-
-gym = pytest.importorskip("gymnasium")
-from gymnasium.utils import seeding  # noqa: E402
-from gymnasium.utils.env_checker import check_env  # noqa: E402
+from gymnasium.utils import seeding
+from gymnasium.utils.env_checker import check_env
 
 from oracle import OraclePredictor
 from sparc.control import ReferenceController, SPARCController
