@@ -76,11 +76,14 @@ def test_evaluate_takes_the_fit_config_of_the_fit(study):
     assert again.results["seed"] == 0 and again.results["controllers"] == result.results["controllers"]
 
 
-def test_a_stored_fit_serves_exactly_the_study_of_its_fit_config(study, tmp_path):
+def test_a_stored_fit_serves_exactly_the_study_of_its_fit_config(study, monkeypatch):
     """``fitted.config == config.fit`` decides reuse: the same fit config reuses it, one epoch more refits."""
+    from sparc.pipeline import FittedSPARC
     from sparc.studies import paper
 
     _, out = study
+    stored = FittedSPARC.load(out / "fitted.sparc").sources
+    monkeypatch.setattr(paper, "sources_digest", lambda: stored)  # sources edited since the fixture: not the point
     config = PaperStudyConfig.default(**TINY, figures=False)
     assert paper._load_fitted(config, out) is not None
     assert paper._load_fitted(config.replace(**{"fit.train.epochs": 3}), out) is None
