@@ -188,3 +188,26 @@ def test_changed_pedestrian_model_is_not_reused_through_the_same_out(tmp_path, m
     again = run(config, out=tmp_path).results["controllers"]
     assert again == run(config).results["controllers"]
     assert again[0]["collisions"] != first[0]["collisions"]
+
+
+class _Stop(Exception):
+    pass
+
+
+@pytest.mark.parametrize("module, config", [("paper", "PaperStudyConfig"), ("guarantees", "GuaranteeStudyConfig")])
+def test_each_study_hands_its_own_fit_config_to_the_fit(module, config, monkeypatch):
+    """No translation on the way: ``pipeline.fit`` receives the study config's ``fit`` object itself."""
+    import importlib
+
+    studies = importlib.import_module(f"sparc.studies.{module}")
+    config, seen = getattr(studies, config).default(**{"fit.train_trajectories": 30, "fit.seed": 4}), []
+
+    def fit(scenario, fit_config, **kwargs):
+        seen.append(fit_config)
+        raise _Stop
+
+    monkeypatch.setattr(studies, "fit", fit)
+    monkeypatch.setattr(studies, "collect_data", lambda *args, **kwargs: None, raising=False)
+    with pytest.raises(_Stop):
+        studies.run(config)
+    assert seen[0] is config.fit
