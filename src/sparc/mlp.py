@@ -1,4 +1,5 @@
-"""The paper's multilayer perceptron predictor and its training (PyTorch is imported here; :mod:`sparc.pipeline` saves it)."""
+"""The paper's multilayer perceptron predictor and its training (PyTorch is imported here; :mod:`sparc.pipeline`
+saves it)."""
 
 from __future__ import annotations
 
@@ -41,7 +42,8 @@ class MLPPredictor:
         d_in, d_out = self.history * self.features, 2 * self.agents
         self.input_mean = np.zeros(d_in) if input_mean is None else as_array(input_mean, "input_mean", shape=(d_in,))
         self.input_std = np.ones(d_in) if input_std is None else as_array(input_std, "input_std", shape=(d_in,))
-        self.target_mean = np.zeros(d_out) if target_mean is None else as_array(target_mean, "target_mean", shape=(d_out,))
+        self.target_mean = (np.zeros(d_out) if target_mean is None
+                            else as_array(target_mean, "target_mean", shape=(d_out,)))
         self.target_std = np.ones(d_out) if target_std is None else as_array(target_std, "target_std", shape=(d_out,))
         self.network = _MLP(d_in, self.hidden, d_out)
         self._inference: nn.Sequential | None = None

@@ -227,14 +227,15 @@ def _table(doc: dict) -> str:
     cols = ["statistic", "betting", "false alarms", "false-alarm rate % [95 % CI]", "detected", "median delay",
             "delay quartiles"]
     rows = [{"statistic": r["statistic"], "betting": r["betting"], "false alarms": f"{r['false_alarms']}/{r['runs']}",
-             "false-alarm rate % [95 % CI]": f"{100 * r['false_alarm_rate']:.1f} [{100 * r['false_alarm_ci95'][0]:.1f}, "
+             "false-alarm rate % [95 % CI]": f"{100 * r['false_alarm_rate']:.1f} "
+                                             f"[{100 * r['false_alarm_ci95'][0]:.1f}, "
                                              f"{100 * r['false_alarm_ci95'][1]:.1f}]",
              "detected": f"{r['detected']}/{r['runs']}", "median delay": f"{r['median_delay']:g}",
              "delay quartiles": f"{r['delay_quartiles'][0]:g}-{r['delay_quartiles'][1]:g}"} for r in doc["rows"]]
     shifted = doc.get("scenario_shift") or []
     where = doc.get("scenario", {}).get("scenario", "?")
-    note = "" if not shifted else (" (deployed in a scenario other than the fit's: "
-                                   + "; ".join(f"{s['key']} {s['fitted']!r} -> {s['deployed']!r}" for s in shifted) + ")")
+    note = "" if not shifted else (" (deployed in a scenario other than the fit's: " + "; ".join(
+        f"{s['key']} {s['fitted']!r} -> {s['deployed']!r}" for s in shifted) + ")")
     return (f"# Alarm: delta = {doc['rows'][0]['delta']:g}, reference {doc['reference']} episodes, null stream "
             f"{doc['stream']} episodes, shifted pool {doc['shift']} episodes of {doc.get('controller', 'sparc')} "
             f"(alpha = {doc['alpha']:g}) in {where} with {doc['pedestrians']} pedestrian(s){note}\n\n"

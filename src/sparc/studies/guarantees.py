@@ -697,16 +697,15 @@ def _radius_text(key: str, radius) -> str:
             f"{np.round(radius.min(axis=0), 3).tolist()}-{np.round(radius.max(axis=0), 3).tolist()}")
 
 
-
-
 def write_report(result: GuaranteeStudyResult, *, figures: bool = True) -> None:
     """Write the tables, the results document and (if ``figures``) the plots into ``result.out``."""
     out, r = result.out, result.results
     closed = [_cells(x) for x in r["rows"]]
     opened = [_cells(x) for x in r["open_loop"]]
     atomic_write_text(out / "guarantees_table.csv", csv_text(closed + opened, _COLUMNS))
-    atomic_write_text(out / "guarantees_sweep.csv", csv_text([dict(_cells(x), alpha=f"{x['alpha']:g}") for x in r["sweep"]],
-                                                         ["alpha"] + _COLUMNS))
+    atomic_write_text(out / "guarantees_sweep.csv",
+                      csv_text([dict(_cells(x), alpha=f"{x['alpha']:g}") for x in r["sweep"]],
+                               ["alpha"] + _COLUMNS))
     write_json(out / "guarantees.json", r)
     open_cols = ["variant", "guarantee", "coverage_step_%", "coverage_step_ci95_%", "coverage_episode_%",
                  "coverage_episode_ci95_%", "bound_%", "verdict", "region_area_m2"]
@@ -731,7 +730,8 @@ def write_report(result: GuaranteeStudyResult, *, figures: bool = True) -> None:
         shift.append(f"| {c['variant']} | {c['intervened_episodes']} | {percent(cl['coverage_episode'])} "
                      f"{interval(cl['coverage_episode_ci95'])} | {percent(op['coverage_episode'])} "
                      f"{interval(op['coverage_episode_ci95'])} | {percent(cl['coverage_step'])} "
-                     f"{interval(cl['coverage_step_ci95'])} | {percent(op['coverage_step'])} {interval(op['coverage_step_ci95'])} |")
+                     f"{interval(cl['coverage_step_ci95'])} | {percent(op['coverage_step'])} "
+                     f"{interval(op['coverage_step_ci95'])} |")
     near = []
     if r["near_vehicle"]:
         labels = [b["bin"] for b in r["near_vehicle"][0]["bins"]]
@@ -739,7 +739,8 @@ def write_report(result: GuaranteeStudyResult, *, figures: bool = True) -> None:
                 "|---|---|" + "---|" * len(labels)]
         for c in sorted(r["near_vehicle"], key=lambda c: (_TABLE_VARIANTS.index(c["variant"]), c["loop"])):
             near.append(f"| {c['variant']} | {c['loop']} | " + " | ".join(
-                f"{percent(b['coverage_step'])} {interval(b['coverage_step_ci95'])} ({b['steps']})" for b in c["bins"]) + " |")
+                f"{percent(b['coverage_step'])} {interval(b['coverage_step_ci95'])} ({b['steps']})"
+                for b in c["bins"]) + " |")
     text = [f"# When does the guarantee hold? ({r['episodes']} episodes of {r['steps']} steps, seed {r['seed']}, "
             f"alpha={r['alpha']:g})", "",
             "## Closed loop", "", markdown(closed, _COLUMNS),

@@ -271,7 +271,8 @@ def _evaluate(config: PaperStudyConfig, predictor, calibrators, timings: dict, o
     metrics = [summarise(s, reference_rate) for s in sims]
     if config.open_loop_episodes != 0:
         metrics = [m if ctl.event is None or m.alpha not in config.alphas
-                   else _open_loop(config, ctl, m, sim, seed, executor) for ctl, m, sim in zip(controllers, metrics, sims)]
+                   else _open_loop(config, ctl, m, sim, seed, executor)
+                   for ctl, m, sim in zip(controllers, metrics, sims)]
     timings["evaluate"] = time.perf_counter() - start
     results = jsonable({
         "sparc_version": __version__, "sparc_sources": sources_digest(), "seed": config.fit.seed,

@@ -90,10 +90,12 @@ def claims(metrics: list[ControllerMetrics], alphas, calibration_size: int) -> l
             scale = rel / m.collision_rate if m.collision_rate > 0 else 0.0
             lo, hi = (c * scale for c in m.collision_ci95)
             lines.append(
-                f"- {tag}: the paper's claim (relative collision rate below alpha) is {_interval_verdict(lo, hi, m.alpha)}: "
+                f"- {tag}: the paper's claim (relative collision rate below alpha) is "
+                f"{_interval_verdict(lo, hi, m.alpha)}: "
                 f"{percent(rel)} % [95 % CI {percent(lo)}, {percent(hi)}] vs {percent(m.alpha, 0)} %. "
                 f"{m.collisions_while_stopped} of its {m.collisions} collisions happened with the vehicle stopped "
-                f"(the pedestrian walked into it), {m.collisions_outside_region} with the pedestrian outside the region.")
+                f"(the pedestrian walked into it), {m.collisions_outside_region} with the pedestrian outside the "
+                "region.")
         spread = coverage_floor(calibration_size, m.alpha)
         if m.score == "paper":
             bound, floor, kind = 1 - 2 * m.alpha, 1 - 2 * (1 - spread), "per coordinate, so the box by the union bound"
@@ -167,7 +169,9 @@ def authors_rows(studies: dict) -> list[dict]:
     bound below their rate at an equal or higher mean speed.
     """
     def cell(m):
-        return "" if m is None else f"{percent(m.collision_rate)} [{percent(m.collision_ci95[0])}, {percent(m.collision_ci95[1])}]"
+        if m is None:
+            return ""
+        return f"{percent(m.collision_rate)} [{percent(m.collision_ci95[0])}, {percent(m.collision_ci95[1])}]"
 
     def speed(m):
         return "" if m is None else f"{m.mean_speed:.2f}"
@@ -178,7 +182,8 @@ def authors_rows(studies: dict) -> list[dict]:
     for n, st in studies.items():
         by = {(m.name, m.score, m.alpha): m for m in st.metrics}
         path = any(k[:2] == ("sparc_path", "horizon_agent") for k in by)
-        ours = {a: by.get(("sparc_path", "horizon_agent", a) if path else ("sparc", "paper", a)) for a in (0.15, 0.25, 0.5)}
+        ours = {a: by.get(("sparc_path", "horizon_agent", a) if path else ("sparc", "paper", a))
+                for a in (0.15, 0.25, 0.5)}
         point = by.get(("path_point", None, None) if path else ("vanilla_cbf", None, None))
         theirs = AUTHORS_TABLE.get(n)
         t = (lambda i: f"{theirs[i]:.2f}" if theirs else "")
@@ -234,7 +239,8 @@ columns: the same regions with the vehicle driving its reference, on the same fi
 
 
 def write_authors_table(out: Path, studies: dict, prefix: str = "authors", model: str = "paper") -> None:
-    """Our numbers beside the authors' released ones (``model``: the pedestrian model): ``{prefix}_table.md`` and ``.csv``."""
+    """Our numbers beside the authors' released ones (``model``: the pedestrian model): ``{prefix}_table.md``
+    and ``.csv``."""
     rows = authors_rows(studies)
     atomic_write_text(out / f"{prefix}_table.csv", csv_text(rows, AUTHORS_COLUMNS))
     atomic_write_text(out / f"{prefix}_table.md", "# The authors' benchmark: collision % [95 % CI] and mean speed "

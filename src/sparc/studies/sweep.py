@@ -395,7 +395,8 @@ class SweepResult:
                              "alpha": "" if c["alpha"] is None else f"{c['alpha']:g}",
                              "collisions": f"{c['collisions']}/{c['episodes']}",
                              "collision_%": percent(c["collision_rate"]),
-                             "ci95_low_%": percent(c["collision_ci95"][0]), "ci95_high_%": percent(c["collision_ci95"][1]),
+                             "ci95_low_%": percent(c["collision_ci95"][0]),
+                             "ci95_high_%": percent(c["collision_ci95"][1]),
                              "relative_%": percent(c["relative_collision_rate"]),
                              "coverage_episode_%": percent(c["coverage_episode"]),
                              "mean_speed_m_s": f"{c['mean_speed']:.2f}"})
