@@ -69,6 +69,17 @@ def test_training_input_errors():
         train_mlp(x, np.zeros((4, 1, 2)))
     with pytest.raises(ValueError, match="TrainConfig.epochs must be an integer >= 1; got 0"):
         TrainConfig(epochs=0)
+    with pytest.raises(ValueError, match="seed must be an integer >= 0; got -1"):
+        train_mlp(np.zeros((4, 2, 6)), np.zeros((4, 1, 2)), seed=-1)
+
+
+def test_the_trainer_takes_its_seed_as_an_argument():
+    """The recipe holds no seed; the same seed gives the same weights, another seed others."""
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(200, 2, 6)), rng.normal(size=(200, 1, 2))
+    config = TrainConfig(epochs=1, batch_size=64)
+    a, b, c = (train_mlp(x, y, config, seed=s)[0].network.state_dict() for s in (3, 3, 4))
+    assert all(torch.equal(a[k], b[k]) for k in a) and not all(torch.equal(a[k], c[k]) for k in a)
 
 
 def test_training_tensors_are_standardised_block_by_block_with_the_same_bits():
@@ -130,7 +141,7 @@ def test_compiled_horizon_windows_are_the_numpy_formulas(trained, history, horiz
     np.testing.assert_array_equal(targets.view(np.uint64), want_targets.view(np.uint64))
 
 
-def _autograd_training(x, y, config, xv, yv):
+def _autograd_training(x, y, config, xv, yv, seed):
     """``train_mlp``'s recipe as a plain autograd loop: ``loss.backward()`` then Adam, per mini-batch."""
     from sparc.mlp import _MLP, _scaled, _standardise
 
@@ -139,9 +150,9 @@ def _autograd_training(x, y, config, xv, yv):
     xt, tt = _scaled(x, x_mean, x_std), _scaled(t, t_mean, t_std)
     xv, tv = _scaled(xv.reshape(len(xv), -1), x_mean, x_std), _scaled(yv.reshape(len(yv), -1), t_mean, t_std)
     with torch.random.fork_rng():
-        torch.manual_seed(config.seed)
+        torch.manual_seed(seed)
         net = _MLP(x.shape[1], config.hidden, t.shape[1]).train()
-    generator = torch.Generator().manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(seed)
     optim = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.StepLR(optim, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
     train_curve, val_curve = [], []
@@ -179,8 +190,8 @@ def test_training_reproduces_autograd_bit_for_bit(samples, history, features, ag
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        model, result = train_mlp(x, y, config, val_inputs=xv, val_targets=yv)
-        weights, train_curve, val_curve = _autograd_training(x, y, config, xv, yv)
+        model, result = train_mlp(x, y, config, seed=samples, val_inputs=xv, val_targets=yv)
+        weights, train_curve, val_curve = _autograd_training(x, y, config, xv, yv, seed=samples)
     finally:
         torch.set_num_threads(before)
     got = model.network.state_dict()
