@@ -42,7 +42,7 @@ from sparc._io import write_json
 from sparc.closed_loop import certify
 from sparc.conformal import conformal_rank
 from sparc.control import SPARCController
-from sparc.data import TrajectoryDataset, collect, residuals
+from sparc.data import TrajectoryDataset, collect
 from sparc.metrics import clopper_pearson
 from sparc.mlp import TrainConfig
 from sparc.models import AuthorsScenario, BrakeReactivePedestrian, CrosswalkScenario, PedestrianConfig

@@ -685,7 +685,8 @@ def bench_social_force(cfg: BenchConfig) -> list[dict]:
                 ratios = [b / a for a, b in zip(*times)]
                 new_v, old_v = step(new_model), step(old_model)  # hypot there, sqrt(x^2 + y^2) here
                 ctx.update(before_us=before, ratios=ratios, max_relative_difference=float(
-                    np.max(np.linalg.norm(new_v - old_v, axis=-1) / np.maximum(np.linalg.norm(old_v, axis=-1), 1e-300))))
+                    np.max(np.linalg.norm(new_v - old_v, axis=-1)
+                           / np.maximum(np.linalg.norm(old_v, axis=-1), 1e-300))))
             target = dict(target="value <= 0.2 us per pedestrian-step at N = 9",
                           met=bool(value <= 0.2)) if agents == 9 else {}
             out.append(figure(f"social_force_step_{model}_n{agents}", value, "us/pedestrian-step",

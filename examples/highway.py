@@ -393,7 +393,8 @@ def run(*, small: bool = False, seed: int = 0, agents: int = 5, alpha: float = A
         filtered = isinstance(env, SafetyFilterWrapper)
         env.close()
         collisions, steps = sum(r["collided"] for r in runs), sum(r["steps"] for r in runs)
-        rows[name] = {"filtered": filtered, "episodes": len(runs), "collisions": collisions, "ci95": clopper_pearson(collisions, len(runs)),
+        rows[name] = {"filtered": filtered, "episodes": len(runs), "collisions": collisions,
+                      "ci95": clopper_pearson(collisions, len(runs)),
                       "collisions_other": sum(r["other"] for r in runs),
                       "distance": float(np.mean([r["distance"] for r in runs])),
                       "mean_speed": sum(r["distance"] for r in runs) / sum(r["time"] for r in runs),

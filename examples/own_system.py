@@ -10,8 +10,8 @@ closes the loop with everything of your own:
 * the scenario, a :class:`sparc.scenarios.Scenario` with its starts and reference controller.
 
 It checks the plug-ins (:mod:`sparc.checks`), fits SPARC (:func:`sparc.pipeline.fit`: collects
-joint trajectories, trains the MLP, calibrates the conformal scores), and compares the reference controller with SPARC over
-many closed-loop episodes.
+joint trajectories, trains the MLP, calibrates the conformal scores), and compares the reference
+controller with SPARC over many closed-loop episodes.
 
     python examples/own_system.py           # 2000 trajectories, 20 epochs, 5000 episodes (under a minute)
     python examples/own_system.py --small   # seconds

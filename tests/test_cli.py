@@ -5,6 +5,7 @@ Every command's handler is replaced by one that fails the test, so a check made 
 work has begun (after collection, training or simulation) fails here instead of passing late."""
 
 import socket
+import subprocess
 import time
 
 import pytest
@@ -100,7 +101,8 @@ def test_closed_loop_and_open_loop_calibration_together_are_refused(files, capsy
 def test_out_that_is_a_file_or_below_one_is_refused(command, files, capsys, no_work):
     command = [{"FILE": files / "file", "SWEEP": files / "sweep.toml"}.get(a, a) for a in command]
     line = _refused([*command, "--out", files / "file"], capsys)
-    assert line == f"sparc: error: --out must be a directory (existing or to be made); got '{files / 'file'}', which is a file"
+    assert line == (f"sparc: error: --out must be a directory (existing or to be made); got '{files / 'file'}', "
+                    "which is a file")
     line = _refused([*command, "--out", files / "file" / "sub" / "out"], capsys)
     assert line == (f"sparc: error: --out must be a directory (existing or to be made); got "
                     f"'{files / 'file' / 'sub' / 'out'}', below '{files / 'file'}', which is a file, not a directory")
@@ -236,7 +238,8 @@ def test_good_input_reaches_the_command_and_the_checks_make_nothing(files, monke
     reached = []
     monkeypatch.setattr(cli, "_reproduce", lambda args: reached.append(args) or 0)
     for out in (files / "new" / "deeper", files / "dir"):
-        assert cli.main(["reproduce", *TINY, "--closed-loop", "--closed-loop-trajectories", "5", "--out", str(out)]) == 0
+        argv = ["reproduce", *TINY, "--closed-loop", "--closed-loop-trajectories", "5", "--out", str(out)]
+        assert cli.main(argv) == 0
     assert [a.out for a in reached] == [files / "new" / "deeper", files / "dir"] and not (files / "new").exists()
     config = cli._config(reached[0])
     assert config.closed_loop.trajectories == 5 and config.closed_loop.certify_trajectories == 10
@@ -246,7 +249,6 @@ def test_good_input_reaches_the_command_and_the_checks_make_nothing(files, monke
 
 def _imports_torch(code: str) -> bool:
     """Whether running ``code`` in a fresh interpreter leaves PyTorch in ``sys.modules``."""
-    import subprocess
     import sys
 
     probe = f"import sys\n{code}\nprint('torch' in sys.modules)"
@@ -265,6 +267,20 @@ def _imports_torch(code: str) -> bool:
 def test_the_parser_version_and_help_import_no_torch(code):
     assert not _imports_torch(code)
     assert _imports_torch("from sparc.studies import guarantees")  # the probe sees PyTorch where it is
+
+
+def test_version_alone_builds_no_parser(capsys):
+    """``sparc --version`` answers before the parser (and the studies it names) is built."""
+    import sys
+
+    probe = ("import sys\nfrom sparc import cli\nassert cli.main(['--version']) == 0\n"
+             "print(sorted(m for m in ('sparc.studies', 'scipy', 'numba', 'torch') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    version, loaded = done.stdout.strip().splitlines()
+    from sparc import __version__
+
+    assert version == __version__ and loaded == "[]"
 
 
 def _subcommands(parser):

@@ -37,11 +37,12 @@ def test_report_files_and_results_contract(study):
                  "collision_vs_alpha.png", "episodes.gif", "fitted.sparc", "training_loss.png"):
         assert (out / name).stat().st_size > 0, name
     doc = read_results(out / "results.json")
-    assert doc["format"] == "sparc-results" and doc["format_version"] == 1
+    assert doc["format"] == "sparc-results" and doc["format_version"] == 2
     assert {"sparc_version", "seed", "episodes", "steps", "scenario", "controllers", "timings_s"} <= set(doc)
     assert set(doc["timings_s"]) == {"collect", "train", "calibrate", "evaluate"}
     names = {(c["name"], c["score"], c["alpha"]) for c in doc["controllers"]}
-    assert {("reference", None, None), ("vanilla_cbf", None, None), ("sparc", "paper", 0.15), ("sparc", "joint", 0.5)} <= names
+    assert {("reference", None, None), ("vanilla_cbf", None, None), ("sparc", "paper", 0.15),
+            ("sparc", "joint", 0.5)} <= names
     for c in doc["controllers"]:
         assert CONTRACT <= set(c)
         lo, hi = c["collision_ci95"]
@@ -95,7 +96,8 @@ def test_evaluate_refuses_a_fit_for_another_scenario(study):
     from sparc.models.scenarios import CrosswalkScenario
 
     config = PaperStudyConfig.default(**TINY, scenario=CrosswalkScenario(d_safe=2.0))
-    with pytest.raises(ValueError, match=re.escape("was fitted for another scenario (d_safe: stored 1.0 vs given 2.0)")):
+    message = "was fitted for another scenario (d_safe: stored 1.0 vs given 2.0)"
+    with pytest.raises(ValueError, match=re.escape(message)):
         evaluate(config, out / "fitted.sparc")
 
 
@@ -143,6 +145,22 @@ def test_presets_are_changes_of_the_defaults():
     assert (both.fit.horizon, both.fit.train.epochs, both.episodes, both.relative_degree) == (10, 50, 100_000, 2)
     assert PaperStudyConfig.default().seeds() == PaperStudyConfig.default(**{"fit.train.epochs": 1}).seeds()
     assert PaperStudyConfig.default().seeds() != PaperStudyConfig.default(**{"fit.seed": 1}).seeds()
+
+
+def test_results_of_the_previous_format_are_refused_by_their_version(study, tmp_path):
+    """Results of format 1 (flat configs, three seeds) are refused loudly, not misread."""
+    import hashlib
+    import json
+
+    from sparc._io import _canonical
+
+    _, out = study
+    doc = json.loads((out / "results.json").read_text())
+    doc["format_version"] = 1
+    doc["sha256"] = hashlib.sha256(_canonical({k: v for k, v in doc.items() if k != "sha256"})).hexdigest()
+    (tmp_path / "old.json").write_text(json.dumps(doc))
+    with pytest.raises(FileFormatError, match="has results format version 1; this SPARC reads 2"):
+        read_results(tmp_path / "old.json")
 
 
 def test_results_file_refuses_corruption(study, tmp_path):

@@ -364,7 +364,8 @@ def test_tiny_study_end_to_end(tmp_path):
             assert r["coverage_step_ci95"][0] <= r["coverage_step"] <= r["coverage_step_ci95"][1]
     ref = closed["reference"]
     assert ref["coverage_step"] is None and ref["collision_causes"]["outside_region"] is None
-    assert (closed["sparc_joint"]["guarantee_event"], closed["one_step_joint"]["guarantee_event"]) == ("episode", "step")
+    events = (closed["sparc_joint"]["guarantee_event"], closed["one_step_joint"]["guarantee_event"])
+    assert events == ("episode", "step")
     assert 0 <= ref["cleared"] <= 1 and closed["sparc_joint"]["clear_time_s"] >= ref["clear_time_s"] - 1e-9
     recalibrated = doc["recalibration"]["0.15"]
     assert recalibrated["iterations"] >= 1 and recalibrated["certificate"] is None

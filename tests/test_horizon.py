@@ -133,7 +133,8 @@ def test_horizon_agent_draws_only_steps_before_the_episode_finished():
 def test_horizon_agent_radius_is_below_the_whole_episode_one():
     rng = np.random.default_rng(5)
     train, res = _residuals(rng, 300), _residuals(rng, 300)
-    radii = {s: HorizonCalibrator(s, seed=1).fit(train).conformalize(res).radius(0.15) for s in HorizonCalibrator.SCORES}
+    radii = {s: HorizonCalibrator(s, seed=1).fit(train).conformalize(res).radius(0.15)
+             for s in HorizonCalibrator.SCORES}
     assert radii["horizon_agent"].shape == (K_STEPS, 2)
     assert np.all(radii["horizon_agent"] < radii["horizon"])
 

@@ -200,7 +200,8 @@ def test_a_class_of_a_script_run_as_main_is_recorded_under_the_name_other_script
         "from sparc._io import describe, qualified_name\n"
         "class Robot:\n    speed = 1.0\n"
         "if __name__ == '__main__':\n    print(qualified_name(Robot), describe(Robot())['class'])\n")
-    (tmp_path / "other.py").write_text("import own\nfrom sparc._io import describe\nprint(describe(own.Robot())['class'])\n")
+    (tmp_path / "other.py").write_text("import own\nfrom sparc._io import describe\n"
+                                       "print(describe(own.Robot())['class'])\n")
     run = lambda script: subprocess.run([sys.executable, script], cwd=tmp_path, capture_output=True, text=True,  # noqa: E731
                                         check=True).stdout.split()
     assert run("own.py") == ["own.Robot", "own.Robot"] and run("other.py") == ["own.Robot"]

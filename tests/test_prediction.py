@@ -56,7 +56,8 @@ def test_dataset_split_is_by_trajectory_and_roundtrips(trained, tmp_path):
     again = TrajectoryDataset.load(tmp_path / "cal.npz")
     np.testing.assert_array_equal(again.trajectories.agent_position, b.trajectories.agent_position)
     assert again.scenario == b.scenario
-    with pytest.raises(ValueError, match=re.escape("split sizes {'x': 400} need 400 trajectories; the dataset has 100")):
+    message = "split sizes {'x': 400} need 400 trajectories; the dataset has 100"
+    with pytest.raises(ValueError, match=re.escape(message)):
         b.split({"x": 400})
 
 
@@ -119,7 +120,8 @@ def test_compiled_joint_state_and_push_are_numpys():
         np.testing.assert_array_equal(got, window)
     with pytest.raises(ShapeError, match=r"z must be \(batch, F\) = \(300, 10\) as the first push; got \(300, 9\)"):
         buffer.push(z[:, :9])
-    with pytest.raises(ShapeError, match=r"y \(\.\.\., N, 2\) with the same leading axes; got \(5, 2\), \(5, 2\) and \(4, 1, 2\)"):
+    message = r"y \(\.\.\., N, 2\) with the same leading axes; got \(5, 2\), \(5, 2\) and \(4, 1, 2\)"
+    with pytest.raises(ShapeError, match=message):
         joint_state(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((4, 1, 2)))
 
 

@@ -108,7 +108,8 @@ def test_transfer_and_several_data_sets_each_at_its_own_rate(tmp_path):
     assert sorted(k for k in result.folds if k.startswith("scenario")) == [
         "scenario/citr/grp_a", "scenario/citr/grp_b", "scenario/dut/grp_a", "scenario/dut/grp_b"]
     assert all(c.startswith("grp") for c in result.folds["transfer/transfer"]["clips"]["test"])
-    with pytest.raises(ValueError, match=r"its velocity columns imply 23\.9\d frames per second, but it is read at 29\.97"):
+    message = r"its velocity columns imply 23\.9\d frames per second, but it is read at 29\.97"
+    with pytest.raises(ValueError, match=message):
         run(RealStudyConfig(data=(("citr", dut),), protocols=("clips",), folds=2, figures=False))
 
 
@@ -154,9 +155,9 @@ def test_cli(tmp_path, capsys):
     from sparc.cli import _handler, _parser
 
     root = synthetic_ethucy(tmp_path / "data")
-    args = _parser().parse_args(["study", "real", "--data", str(root), "--format", "ethucy", "--out", str(tmp_path / "o"),
-                              "--scenes", "eth", "--history", "3", "--epochs", "1", "--horizons", "0.4",
-                              "--predictors", "constant_velocity", "--no-figures"])
+    args = _parser().parse_args(["study", "real", "--data", str(root), "--format", "ethucy",
+                                 "--out", str(tmp_path / "o"), "--scenes", "eth", "--history", "3", "--epochs", "1",
+                                 "--horizons", "0.4", "--predictors", "constant_velocity", "--no-figures"])
     assert _handler(args)(args) == 0
     assert "results written to" in capsys.readouterr().out and (tmp_path / "o" / "real_table.md").exists()
     for argv, message in ((["--data", str(tmp_path / "none"), "--format", "citr", "--quiet"],

@@ -18,7 +18,7 @@ import numpy as np
 
 from sparc.errors import FileFormatError
 
-RESULTS_VERSION = 1
+RESULTS_VERSION = 2  # 2: study configs hold fit: FitConfig, one seed (fit.seed)
 
 __all__ = ["write_results", "read_results", "atomic_write_bytes", "atomic_write_text", "write_json", "write_checked",
            "read_checked", "write_checked_json", "read_checked_json", "describe", "differences", "parameters",

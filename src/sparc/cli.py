@@ -434,7 +434,13 @@ def _authors(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point. Bad input prints one line ``sparc: error: ...`` and exits with status 2: every
-    option is checked (:func:`check_args`) before any work."""
+    option is checked (:func:`check_args`) before any work. ``sparc --version`` alone answers
+    without building the parser (nothing of the studies imported)."""
+    if (sys.argv[1:] if argv is None else list(argv)) == ["--version"]:
+        from sparc import __version__
+
+        print(__version__)
+        return 0
     parser = _parser()
     try:
         args = parser.parse_args(argv)

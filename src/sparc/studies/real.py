@@ -62,7 +62,8 @@ from sparc.recorded import ETHUCY_SCENES
 from sparc.studies.tables import interval, markdown, percent
 
 __all__ = ["FORMATS", "PREDICTORS", "DEFAULT_PREDICTORS", "REGIONS", "CALIBRATIONS", "PROTOCOLS", "STRATA",
-           "RealStudyConfig", "RealStudyResult", "clustered_interval", "paired_bootstrap", "aci_misses", "aci_misses_stream", "run",
+           "RealStudyConfig", "RealStudyResult", "clustered_interval", "paired_bootstrap", "aci_misses",
+           "aci_misses_stream", "run",
            "write_report", "main_from_args"]
 
 log = logging.getLogger("sparc")
@@ -418,7 +419,8 @@ def _inputs(samples) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _centred(samples) -> np.ndarray:
-    """Joint windows ``(S, H, 6)`` relative to ``Y_t`` (the vehicle's only where one is present), for the paper's MLP."""
+    """Joint windows ``(S, H, 6)`` relative to ``Y_t`` (the vehicle's only where one is present), for the
+    paper's MLP."""
     w = samples.windows.copy()
     y_t = w[:, -1:, 4:6].copy()
     w[..., 4:6] -= y_t
@@ -766,8 +768,8 @@ def _markdown(result: RealStudyResult) -> str:
             lines.append(f"- {key}: {shown} ({gate['held_out_by']}, rule {gate.get('rule', '-')}); best epochs coupled "
                          f"{info['coupled_fit']['best_epoch']}, vehicle-free {info['vehicle_free_fit']['best_epoch']}")
     lines += ["", "coverage: trajectory calibration = test tracks covered at every prediction time; step "
-              "calibration = the track-averaged fraction of covered times (mean over the step draws; area likewise). ok: within max(5 points, the interval's "
-              "half-width) of 1 - alpha, or above it.", ""]
+              "calibration = the track-averaged fraction of covered times (mean over the step draws; area "
+              "likewise). ok: within max(5 points, the interval's half-width) of 1 - alpha, or above it.", ""]
     return "\n".join(lines)
 
 

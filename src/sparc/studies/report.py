@@ -186,7 +186,10 @@ def authors_rows(studies: dict) -> list[dict]:
                 for a in (0.15, 0.25, 0.5)}
         point = by.get(("path_point", None, None) if path else ("vanilla_cbf", None, None))
         theirs = AUTHORS_TABLE.get(n)
-        t = (lambda i: f"{theirs[i]:.2f}" if theirs else "")
+
+        def t(i, theirs=theirs):
+            return f"{theirs[i]:.2f}" if theirs else ""
+
         m15 = ours[0.15]
         beats = ""
         if m15 is not None and theirs:
