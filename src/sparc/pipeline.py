@@ -2,20 +2,36 @@
 
 :func:`fit` returns a :class:`FittedSPARC` (the predictor, its calibrators for every score, and
 the descriptions of what they were made for), which saves and loads as one checksummed file and
-builds the controller for any score and ``alpha``::
+builds the controller for any score and ``alpha`` (here at tiny sizes; the defaults are the
+study's)::
 
-    fitted = fit(scenario, FitConfig(horizon=15))
-    controller = fitted.controller("horizon_agent", 0.15, PathFilter(system=scenario.system, d_safe=1.0))
-    fitted.save("fitted.sparc")
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> from sparc.mlp import TrainConfig
+    >>> from sparc.models import CrosswalkScenario
+    >>> from sparc.safety import SafetyFilter
+    >>> scenario = CrosswalkScenario()
+    >>> config = FitConfig(train_trajectories=20, val_trajectories=5, cal_trajectories=30, horizon=3,
+    ...                    train=TrainConfig(epochs=1))
+    >>> fitted = fit(scenario, config)
+    >>> sorted(fitted.calibrators)
+    ['horizon', 'horizon_agent', 'horizon_pooled', 'joint', 'paper']
+    >>> cbf = SafetyFilter(system=scenario.system, d_safe=scenario.d_safe)
+    >>> controller = fitted.controller("joint", 0.2, cbf)  # dt from the fit
+    >>> controller.dt == fitted.dt == scenario.dt
+    True
+    >>> path = fitted.save(Path(tempfile.mkdtemp()) / "fitted.sparc")
 
 Closed-loop calibration (:func:`recalibrate_closed_loop`, or ``fit(..., deploy=[(score, alpha,
 safety_filter, ClosedLoopConfig())])``) recalibrates a score on rollouts of the deployed
 controller until the radius settles and certifies it on fresh rollouts; the fit with that
 result (:meth:`FittedSPARC.with_closed_loop`) builds that controller with the closed-loop radius::
 
-    result = recalibrate_closed_loop(fitted, scenario, path_filter, "horizon_agent", 0.15)
-    result.converged, result.radius, result.certificate.level, result.certificate.holds
-    fitted = fitted.with_closed_loop(result)
+    >>> result = recalibrate_closed_loop(fitted, scenario, cbf, "joint", 0.2,
+    ...                                  ClosedLoopConfig(trajectories=30, certify_trajectories=30))
+    >>> result.radius.shape, result.certificate.episodes
+    ((2,), 30)
+    >>> fitted = fitted.with_closed_loop(result)
 
 Training samples are windows of ``H`` joint states and, for each of the next ``k`` steps, the
 mean velocity ``(Y_{t+j} - Y_t) / (j dt)``, ``j = 1..k`` (targets ``(samples, N k, 2)``); steps
