@@ -41,7 +41,6 @@ The update rule, the stopping tolerance and what is returned without convergence
 
 from __future__ import annotations
 
-import copy
 import logging
 import math
 import warnings
@@ -337,23 +336,6 @@ def certificate_p_value(event: str, level: float, interval: tuple[float, float],
     return float(norm.cdf((level - expected) / scale)), expected
 
 
-def _conformalized(calibrator: ConformalCalibrator, res: np.ndarray, lengths: np.ndarray, *, seed: int | None,
-                   weighting: str) -> ConformalCalibrator:
-    """A copy of ``calibrator`` (scales kept) conformalized on ``res`` (horizon scores: with the
-    episodes' lengths, fresh draws from ``seed`` and ``weighting``, or the calibrator's own
-    ``"length"``)."""
-    if isinstance(calibrator, HorizonCalibrator):
-        if calibrator.score != "horizon_agent":
-            weighting = "episode"  # only the one-draw score has a pooled event to weigh for
-        elif calibrator.weighting == "length":
-            weighting = "length"
-        new = HorizonCalibrator(calibrator.score, seed=seed if calibrator.score == "horizon_agent" else None,
-                                weighting=weighting)
-        new.scales = calibrator.scales
-        return new.conformalize(res, lengths)
-    return copy.copy(calibrator).conformalize(res)
-
-
 def _level_radius(cal: ConformalCalibrator, alpha: float) -> np.ndarray:
     return np.asarray(cal.radius(alpha), dtype=float)
 
@@ -406,13 +388,13 @@ def recalibrate(scenario: Scenario, predictor: Predictor, calibrator: ConformalC
     if calibrator.scores is None:
         raise ConfigError("calibrator must be conformalized (open loop) before recalibrate; got one without scores")
     draw_seed = seed if draw_seed is None else draw_seed
-    one_step = not isinstance(calibrator, HorizonCalibrator)  # its regions are applied at every step
+    one_step = not calibrator.multi_step  # its regions are applied at every step
 
     def evaluate(radius, rollouts=seed):
         res, lengths = closed_loop_residuals(scenario, predictor, make_controller(radius), trajectories=trajectories,
                                              seed=rollouts, shard_size=shard_size, one_step=one_step,
                                              executor=executor)
-        return _conformalized(calibrator, res, lengths, seed=draw_seed, weighting=weighting)
+        return calibrator.reconformalized(res, lengths, seed=draw_seed, weighting=weighting)
 
     fresh = seed + 1 if verify_seed is None else verify_seed
     return iterate(calibrator, alpha, evaluate, tol=tol, max_iterations=max_iterations, update=update, beta=beta,

@@ -17,6 +17,7 @@ Scores (DESIGN 3.3, 3.4):
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -31,6 +32,7 @@ __all__ = [
     "SPREAD_QUANTILE",
     "ConformalCalibrator",
     "HorizonCalibrator",
+    "calibrator_from_dict",
     "check_residuals",
     "conformal_quantile",
     "conformal_rank",
@@ -149,11 +151,13 @@ def check_residuals(residuals, name: str) -> np.ndarray:
 class ConformalCalibrator:
     """Split conformal calibration of a box around the predicted agent velocity.
 
-    Use in stages: ``fit(train_residuals)`` (fixes the joint score's scales),
-    ``conformalize(cal_residuals)`` (computes the calibration scores), then ``radius(alpha)``
-    or ``predict_region(...)``. Radii are half-widths in m/s, shape ``(2,)``. ``event``: the
-    coverage event the calibration bounds (:class:`sparc.metrics.ControllerMetrics`),
-    ``"episode"``: every step of an episode.
+    Use in stages: ``fit(train_residuals)`` (fixes the scales ``s_j``),
+    ``conformalize(cal_residuals, lengths=None)`` (computes the calibration scores), then
+    ``radius(alpha)`` or ``predict_region(...)``. Radii are half-widths in m/s, shape ``(2,)``.
+    ``event``: the coverage event the calibration bounds (:class:`sparc.metrics.ControllerMetrics`),
+    ``"episode"``: every step of an episode. :class:`HorizonCalibrator` takes the same calls
+    (``multi_step``: its residuals have a horizon axis); :func:`calibrator_from_dict` restores
+    either.
 
     >>> rng = np.random.default_rng(0)
     >>> cal = ConformalCalibrator("joint").fit(rng.normal(size=(50, 10, 1, 2)))
@@ -162,35 +166,59 @@ class ConformalCalibrator:
     (2,)
     """
 
+    SCORES = SCORES
     event = "episode"
+    #: Residuals ``(K, T, N, k, 2)`` with a horizon axis (else ``(K, T, N, 2)``).
+    multi_step = False
 
     def __init__(self, score: str = "paper"):
-        self.score = check_choice(score, "score", SCORES)
+        self.score = check_choice(score, "score", self.SCORES)
         self.scales: np.ndarray | None = None
         self.scores: np.ndarray | None = None
 
+    def _residuals(self, residuals, name: str) -> np.ndarray:
+        return check_residuals(residuals, name)
+
     def fit(self, train_residuals) -> ConformalCalibrator:
-        """Fix the per-coordinate scales ``s_j`` (root mean square of the training residuals)."""
-        residuals = check_residuals(train_residuals, "train_residuals")
-        scales = np.sqrt(np.mean(residuals ** 2, axis=(0, 1, 2)))
+        """Fix the scales ``s`` (root mean square of the training residuals per coordinate, and
+        per horizon for multi-step residuals)."""
+        scales = np.sqrt(np.mean(self._residuals(train_residuals, "train_residuals") ** 2, axis=(0, 1, 2)))
         if not np.all(scales > 0):
-            raise ConfigError(f"training residuals must not vanish in any coordinate; got RMS {scales}")
+            raise ConfigError(f"training residuals must not vanish in any coordinate (or horizon); got RMS {scales}")
         self.scales = scales
         return self
 
-    def score_trajectories(self, residuals) -> np.ndarray:
-        """Scores of whole trajectories: ``(K, T, N, 2) -> (K, 2)`` (paper) or ``(K,)`` (joint)."""
+    def _lengths(self, residuals: np.ndarray, lengths) -> np.ndarray:
+        """``lengths: (K,)``, the steps before each episode finished (every step if None)."""
+        k, steps = residuals.shape[:2]
+        if lengths is None:
+            return np.full(k, steps)
+        lengths = as_array(lengths, "lengths", shape=(k,))
+        if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
+            raise ConfigError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
+        return lengths
+
+    def score_trajectories(self, residuals, lengths=None) -> np.ndarray:
+        """Scores of whole trajectories: ``(K, T, N, 2) -> (K, 2)`` (paper) or ``(K,)`` (joint).
+        ``lengths: (K,)`` are checked only: a step after its episode finished has residual 0."""
         if self.scales is None:
             raise IncorrectOrderError("Incorrect method order: call fit before conformalize.")
-        residuals = np.abs(check_residuals(residuals, "residuals"))
+        residuals = np.abs(self._residuals(residuals, "residuals"))
+        self._lengths(residuals, lengths)
         if self.score == "paper":
             return residuals.max(axis=(1, 2))
         return (residuals / self.scales).max(axis=(1, 2, 3))
 
-    def conformalize(self, cal_residuals) -> ConformalCalibrator:
+    def conformalize(self, cal_residuals, lengths=None) -> ConformalCalibrator:
         """Compute and keep the calibration scores of held-out trajectories."""
-        self.scores = self.score_trajectories(cal_residuals)
+        self.scores = self.score_trajectories(cal_residuals, lengths)
         return self
+
+    def reconformalized(self, residuals, lengths=None, *, seed: int | None = None,
+                        weighting: str | None = None) -> ConformalCalibrator:
+        """A copy, scales kept, conformalized on other residuals (e.g. closed-loop rollouts);
+        ``seed`` and ``weighting`` are the draws' of a multi-step score."""
+        return copy.copy(self).conformalize(residuals, lengths)
 
     @property
     def n(self) -> int:
@@ -256,6 +284,7 @@ class HorizonCalibrator(ConformalCalibrator):
 
     SCORES = ("horizon", "horizon_agent")
     WEIGHTINGS = ("episode", "length")
+    multi_step = True
 
     @property
     def event(self) -> str:
@@ -266,69 +295,65 @@ class HorizonCalibrator(ConformalCalibrator):
         return "horizon_pooled" if self.weighting == "length" else "horizon_agent"
 
     def __init__(self, score: str = "horizon", *, seed: int | None = None, weighting: str = "episode"):
-        self.score = check_choice(score, "score", self.SCORES)
+        super().__init__(score)
         self.weighting = check_choice(weighting, "weighting", self.WEIGHTINGS)
         if self.weighting == "length" and self.score != "horizon_agent":
             raise ConfigError(f"weighting='length' applies to the 'horizon_agent' score (one draw per episode); "
-                             f"got score {self.score!r}")
+                              f"got score {self.score!r}")
         self.max_weight: float | None = None  # weighting='length': the most pairs one episode can have
         self.episodes: int | None = None  # weighting='length': calibration episodes behind the pooled scores
         if seed is None and self.score == "horizon_agent":
-            raise ConfigTypeError("HorizonCalibrator('horizon_agent') needs seed= for its (step, agent) draws, derived "
-                            "from the run's seed (its guarantee is marginal over those draws); got None")
+            raise ConfigTypeError("HorizonCalibrator('horizon_agent') needs seed= for its (step, agent) draws, "
+                                  "derived from the run's seed (its guarantee is marginal over those draws); got None")
         self.seed = None if seed is None else check_positive_int(seed, "seed", minimum=0)
-        self.scales = None
-        self.scores = None
 
-    @staticmethod
-    def _check(residuals, name):
+    def _residuals(self, residuals, name: str) -> np.ndarray:
         residuals = as_array(residuals, name, ndim=5)
         if residuals.shape[-1] != 2 or 0 in residuals.shape:
-            raise ShapeError(f"{name} must have shape (trajectories, steps, N, k, 2), none empty; "
-                             f"got {residuals.shape}")
+            raise ShapeError(f"{name} must have shape (trajectories, steps, N, k, 2), none empty; got "
+                             f"{residuals.shape}")
         return residuals
 
-    def fit(self, train_residuals) -> HorizonCalibrator:
-        scales = np.sqrt(np.mean(self._check(train_residuals, "train_residuals") ** 2, axis=(0, 1, 2)))
-        if not np.all(scales > 0):
-            raise ConfigError(f"training residuals must not vanish at any horizon and coordinate; got RMS {scales}")
-        self.scales = scales
-        return self
-
     def score_trajectories(self, residuals, lengths=None) -> np.ndarray:
-        """Scores ``(K,)``; ``lengths: (K,)`` are the steps before each episode finished (for
-        ``"horizon_agent"``; every step counts if None)."""
+        """Scores ``(K,)`` (every live pair of every episode for ``weighting="length"``);
+        ``lengths: (K,)`` are the steps before each episode finished (every step counts if None)."""
         if self.scales is None:
             raise IncorrectOrderError("Incorrect method order: call fit before conformalize.")
-        residuals = self._check(residuals, "residuals")
+        residuals = self._residuals(residuals, "residuals")
         if self.score == "horizon":
             return (np.abs(residuals) / self.scales).max(axis=(1, 2, 3, 4))
         k, steps, agents = residuals.shape[:3]
-        if lengths is None:
-            lengths = np.full(k, steps)
-        lengths = as_array(lengths, "lengths", shape=(k,))
-        if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
-            raise ConfigError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
-        windows = np.minimum(lengths, steps).astype(int)
+        windows = np.minimum(self._lengths(residuals, lengths), steps).astype(int)
         if self.weighting == "length":  # every live (window, agent) pair
             live = np.arange(steps)[None, :] < windows[:, None]
-            self._pooled = (float(steps * agents), k)
             return (np.abs(residuals) / self.scales).max(axis=(3, 4))[live].ravel()
         rng = np.random.default_rng(self.seed)
         step = rng.integers(windows)
         agent = rng.integers(agents, size=k)
         return (np.abs(residuals[np.arange(k), step, agent]) / self.scales).max(axis=(1, 2))  # the drawn pairs only
 
-    def conformalize(self, cal_residuals, lengths=None) -> "HorizonCalibrator":
+    def conformalize(self, cal_residuals, lengths=None) -> HorizonCalibrator:
         """Compute and keep the calibration scores (``lengths`` as in :meth:`score_trajectories`;
-        needed for ``weighting="length"``)."""
+        needed for ``weighting="length"``, which also keeps ``episodes`` and ``max_weight``)."""
         if self.weighting == "length" and lengths is None:
             raise ConfigError("weighting='length' needs the episodes' lengths (conformalize(residuals, lengths)); "
-                             "got None")
+                              "got None")
         self.scores = self.score_trajectories(cal_residuals, lengths)
         if self.weighting == "length":
-            self.max_weight, self.episodes = self._pooled
+            shape = np.shape(cal_residuals)
+            self.max_weight, self.episodes = float(shape[1] * shape[2]), int(shape[0])
         return self
+
+    def reconformalized(self, residuals, lengths=None, *, seed: int | None = None,
+                        weighting: str | None = None) -> HorizonCalibrator:
+        """A copy, scales kept, conformalized on other residuals: ``"horizon_agent"`` with fresh
+        draws from ``seed`` and the ``weighting`` given (its own ``"length"`` kept), ``"horizon"``
+        as it is."""
+        agent = self.score == "horizon_agent"
+        weighting = "length" if self.weighting == "length" else (weighting or "episode") if agent else "episode"
+        new = HorizonCalibrator(self.score, seed=seed if agent else None, weighting=weighting)
+        new.scales = self.scales
+        return new.conformalize(residuals, lengths)
 
     def quantile(self, alpha: float, *, on_infinite: str = "inf") -> float:
         """The calibrated quantile ``q`` (score units; ``radius = q * scales``)."""
@@ -369,3 +394,13 @@ class HorizonCalibrator(ConformalCalibrator):
         if cal.weighting == "length":
             cal.max_weight, cal.episodes = float(state["max_weight"]), int(state["episodes"])
         return cal
+
+
+def calibrator_from_dict(state: dict) -> ConformalCalibrator:
+    """A stored calibrator (:meth:`ConformalCalibrator.to_dict`) of the class whose scores hold its
+    score."""
+    for cls in (ConformalCalibrator, HorizonCalibrator):
+        if state.get("score") in cls.SCORES:
+            return cls.from_dict(state)
+    raise ConfigError(f"unknown calibrator score {state.get('score')!r}; choose one of "
+                      f"{', '.join(map(repr, ConformalCalibrator.SCORES + HorizonCalibrator.SCORES))}")

@@ -55,7 +55,7 @@ import numpy as np
 from sparc._io import describe, differences, digest, jsonable, read_checked, sources_digest, write_checked
 from sparc._validation import check_alpha, check_positive, check_positive_int
 from sparc.closed_loop import Certificate, ClosedLoopConfig, RecalibrationResult, certify, recalibrate
-from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator
+from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator, calibrator_from_dict
 from sparc.control import SPARCController
 from sparc.data import TrajectoryDataset, collect, residuals
 from sparc.errors import ConfigError, FileFormatError
@@ -261,7 +261,7 @@ class FittedSPARC:
             base.network.load_state_dict(weights)
             base.network.eval()
             predictor = base if meta["horizon"] == 1 else HorizonPredictor(base, meta["horizon"])
-            calibrators = {k: _calibrator_from_dict(state) for k, state in meta["calibrators"].items()}
+            calibrators = {k: calibrator_from_dict(state) for k, state in meta["calibrators"].items()}
             config = meta["config"]
             train = {**config["train"], "hidden": tuple(config["train"]["hidden"])}
             config = FitConfig(**{**config, "train": TrainConfig(**train)})
@@ -273,18 +273,12 @@ class FittedSPARC:
                    meta["timings"], closed, sources=meta.get("sources"), shift=shift)
 
 
-def _calibrator_from_dict(state: dict) -> ConformalCalibrator:
-    """A stored calibrator (:meth:`ConformalCalibrator.to_dict`) of its own class."""
-    horizon = state.get("score") in HorizonCalibrator.SCORES
-    return (HorizonCalibrator if horizon else ConformalCalibrator).from_dict(state)
-
-
 def _stored_recalibration(item: dict, calibrators: dict) -> RecalibrationResult:
     """A loaded closed-loop calibration: its radii, changes, checks and certificate as stored (the
     iterations' scores are not kept; the calibrator is the open-loop one with the stored event)."""
     r = item["result"]
     cal = copy.copy(calibrators[item["key"][0]])
-    if isinstance(cal, HorizonCalibrator) and item["event"] == "horizon_pooled":
+    if item["event"] == "horizon_pooled":  # the length-weighted horizon_agent calibration
         cal.weighting = "length"
     certificate = None
     if r["certificate"] is not None:

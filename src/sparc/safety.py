@@ -206,7 +206,10 @@ def _single_constraint(u_ref, a, b, u_min, u_max):
             met = _meets(an[miss][:, None], bn[miss][:, None], again)[:, 0]
             u[miss] = np.where(met[:, None], again, best[miss])
     # lambda of the scaled row is that of the row as given over the scale: 2 lambda scale is its multiplier
-    return QPSolution(u=u, feasible=feasible, active=active, multiplier=(2.0 * lam * scale)[:, None])
+    # (inf where it exceeds the largest float: a row of norm ~1e-300 against |u_ref| ~ 1e8)
+    with np.errstate(over="ignore"):
+        multiplier = 2.0 * lam * scale
+    return QPSolution(u=u, feasible=feasible, active=active, multiplier=multiplier[:, None])
 
 
 @kernel
