@@ -15,6 +15,8 @@ import sys
 from pathlib import Path
 from urllib.parse import urlsplit
 
+from sparc.errors import ConfigError
+
 __all__ = ["check_args", "main"]
 
 #: Seconds ``--scheduler``'s address is given to accept a connection.
@@ -34,7 +36,7 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(f"{message} (`{self.prog} --help` lists the options)")
 
 
-class _UsageError(ValueError):
+class _UsageError(ConfigError):
     pass
 
 
@@ -256,9 +258,9 @@ def _counts(text: str, option: str) -> tuple[int, ...]:
     try:
         counts = tuple(int(c) for c in text.split(","))
     except ValueError:
-        raise ValueError(f"{option} must be comma-separated integers such as 1,3,9; got {text!r}") from None
+        raise ConfigError(f"{option} must be comma-separated integers such as 1,3,9; got {text!r}") from None
     if min(counts) < 1:
-        raise ValueError(f"{option} must be comma-separated integers >= 1 such as 1,3,9; got {text!r}")
+        raise ConfigError(f"{option} must be comma-separated integers >= 1 such as 1,3,9; got {text!r}")
     return counts
 
 
@@ -266,9 +268,9 @@ def _alphas(text: str) -> tuple[float, ...]:
     try:
         alphas = tuple(float(a) for a in text.split(","))
     except ValueError:
-        raise ValueError(f"--alphas must be comma-separated numbers such as 0.15,0.5; got {text!r}") from None
+        raise ConfigError(f"--alphas must be comma-separated numbers such as 0.15,0.5; got {text!r}") from None
     if not all(0.0 < a < 1.0 for a in alphas):
-        raise ValueError(f"--alphas must be comma-separated numbers in the open interval (0, 1) such as 0.15,0.5; "
+        raise ConfigError(f"--alphas must be comma-separated numbers in the open interval (0, 1) such as 0.15,0.5; "
                          f"got {text!r}")
     return alphas
 
@@ -291,11 +293,11 @@ def _check_out(path: Path, option: str = "--out") -> None:
             continue
         if at.is_dir():
             if not os.access(at, os.W_OK | os.X_OK):
-                raise ValueError(f"{option} must be a directory this user can write into; got {str(path)!r}"
+                raise ConfigError(f"{option} must be a directory this user can write into; got {str(path)!r}"
                                  + ("" if at == path else f", below {str(at)!r}") + ", which is not writable")
             return
         what = "a file" if at.exists() else "a broken symbolic link"
-        raise ValueError(f"{option} must be a directory (existing or to be made); got {str(path)!r}"
+        raise ConfigError(f"{option} must be a directory (existing or to be made); got {str(path)!r}"
                          + (f", which is {what}" if at == path else f", below {str(at)!r}, which is {what}, not a "
                             "directory"))
 
@@ -303,7 +305,7 @@ def _check_out(path: Path, option: str = "--out") -> None:
 def _check_file(path: Path, option: str, kind: str, what: str) -> None:
     """``path`` is an existing file (``kind``: ``"fitted"``, ``"sweep"``), or not a directory at least."""
     if path.is_dir():
-        raise ValueError(f"{option} must be {what}; got {str(path)!r}, which is a directory")
+        raise ConfigError(f"{option} must be {what}; got {str(path)!r}, which is a directory")
     if not path.exists():
         raise FileNotFoundError(f"{option} must be {what}; got {str(path)!r}: {kind} file not found")
 
@@ -318,9 +320,9 @@ def _check_scheduler(address: str) -> None:
     try:
         host, port = parts.hostname, parts.port or 8786
     except ValueError:
-        raise ValueError(f"--scheduler must be {expected}; got {address!r}, whose port is not a number") from None
+        raise ConfigError(f"--scheduler must be {expected}; got {address!r}, whose port is not a number") from None
     if not host:
-        raise ValueError(f"--scheduler must be {expected}; got {address!r}, which names no host")
+        raise ConfigError(f"--scheduler must be {expected}; got {address!r}, which names no host")
     try:
         socket.create_connection((host, port), timeout=SCHEDULER_TIMEOUT).close()
     except socket.timeout:
@@ -331,7 +333,7 @@ def _check_scheduler(address: str) -> None:
         reason = (exc.strerror or type(exc).__name__).lower()
     else:
         return
-    raise ValueError(f"--scheduler must be {expected}; got {address!r}, where nothing accepts connections "
+    raise ConfigError(f"--scheduler must be {expected}; got {address!r}, where nothing accepts connections "
                      f"({host}:{port}: {reason})")
 
 
@@ -339,16 +341,16 @@ def _closed_loop_checks(args) -> None:
     authors = getattr(args, "benchmark", None) == "authors"
     open_loop = authors and args.open_loop_calibration
     if open_loop and args.closed_loop:
-        raise ValueError("--closed-loop and --open-loop-calibration contradict each other; got both")
+        raise ConfigError("--closed-loop and --open-loop-calibration contradict each other; got both")
     on = args.closed_loop or (authors and not open_loop)
     for dest in _CLOSED_LOOP_OPTIONS:
         if _given(args, dest) and not on:
             value = getattr(args, dest)
             given = _option(dest) + ("" if value is True else f" {value}")
             if open_loop:
-                raise ValueError(f"{_option(dest)} configures the closed-loop calibration, which "
+                raise ConfigError(f"{_option(dest)} configures the closed-loop calibration, which "
                                  f"--open-loop-calibration turns off; got {given} with --open-loop-calibration")
-            raise ValueError(f"{_option(dest)} configures the closed-loop calibration, which --closed-loop turns on; "
+            raise ConfigError(f"{_option(dest)} configures the closed-loop calibration, which --closed-loop turns on; "
                              f"got {given} without --closed-loop")
 
 
@@ -387,12 +389,12 @@ def check_args(args: argparse.Namespace) -> None:
     if args.command == "sweep":
         _check_file(args.config, "sparc sweep CONFIG", "sweep", "a sweep file (TOML; docs/sweeps.md)")
         if args.scheduler is not None and args.workers is not None:
-            raise ValueError(f"--workers applies to local processes or a LocalCluster (--cluster local); got "
+            raise ConfigError(f"--workers applies to local processes or a LocalCluster (--cluster local); got "
                              f"--workers {args.workers} with --scheduler {args.scheduler}, whose workers are the "
                              "`dask worker` processes started for it")
     if getattr(args, "study", None) == "alarm" and args.pedestrian_model is not None and args.scenario != "authors":
         given = "without --scenario" if args.scenario is None else f"with --scenario {args.scenario}"
-        raise ValueError(f"--pedestrian-model applies to --scenario authors; got --pedestrian-model "
+        raise ConfigError(f"--pedestrian-model applies to --scenario authors; got --pedestrian-model "
                          f"{args.pedestrian_model} {given}")
     if args.command == "sweep":
         from sparc.studies.sweep import out_dir

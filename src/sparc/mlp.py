@@ -197,7 +197,7 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
     if targets.shape[0] != inputs.shape[0] or targets.shape[2] != 2:
         raise ShapeError(f"targets must have shape ({inputs.shape[0]}, N, 2); got {targets.shape}")
     if inputs.shape[0] == 0:
-        raise ValueError("inputs must hold at least one training sample; got 0")
+        raise ConfigError("inputs must hold at least one training sample; got 0")
     samples, history, features = inputs.shape
     x = inputs.reshape(samples, -1)
     t = targets.reshape(samples, -1)

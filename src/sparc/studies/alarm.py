@@ -43,7 +43,7 @@ from sparc._io import describe, differences, jsonable
 from sparc._validation import check_alpha, check_positive_int
 from sparc.closed_loop import closed_loop_residuals
 from sparc.control import ReferenceController
-from sparc.errors import ConfigError, FileFormatError
+from sparc.errors import ConfigError, ConfigTypeError, FileFormatError
 from sparc.metrics import clopper_pearson
 from sparc.models.scenarios import AuthorsScenario, CrosswalkScenario, CrosswalkScenario2D
 from sparc.models.vehicles import DoubleIntegrator2D
@@ -158,7 +158,7 @@ def run(fitted_path, *, scenario: Scenario | None = None, pedestrians: int | Non
     if pedestrians is not None:
         pedestrians = check_positive_int(pedestrians, "pedestrians")
     if scenario is not None and not isinstance(scenario, Scenario):
-        raise TypeError(f"scenario must be a sparc.scenarios.Scenario or None; got {type(scenario).__name__}")
+        raise ConfigTypeError(f"scenario must be a sparc.scenarios.Scenario or None; got {type(scenario).__name__}")
     fitted = FittedSPARC.load(fitted_path)
     if "horizon_agent" not in fitted.calibrators:
         raise ConfigError(f"{fitted_path} was fitted with horizon {fitted.config.horizon}; the alarm study needs a "

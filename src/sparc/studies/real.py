@@ -255,7 +255,7 @@ def clustered_interval(values, clusters, level_z: float = Z95) -> tuple[float, f
     _, inverse = np.unique(np.asarray(clusters), return_inverse=True)
     n, c = len(values), int(inverse.max()) + 1 if len(values) else 0
     if n == 0:
-        raise ValueError("clustered_interval needs at least one value; got 0")
+        raise ConfigError("clustered_interval needs at least one value; got 0")
     p = float(values.mean())
     if c < 2:
         return p, 0.0, 1.0
@@ -403,7 +403,7 @@ def _folds(config: RealStudyConfig):
             data = _load(config, config.data)
             groups = sorted({c.group for c in data.clips})
             if len(groups) < 2:
-                raise ValueError(f"protocol 'scenario' needs clips of at least two scenario groups; got {groups}")
+                raise ConfigError(f"protocol 'scenario' needs clips of at least two scenario groups; got {groups}")
             for g in groups:
                 rest = recorded.split_by_clip(data.select([c.name for c in data.clips if c.group != g]), quarter,
                                               seed=seed)
@@ -432,7 +432,7 @@ def _split_held(train, seed: int):
     """``(fit, held)`` clips of ``train``: a random fifth (at least one) held out for early stopping."""
     names = [c.name for c in train.clips]
     if len(names) < 2:
-        raise ValueError(f"the learned predictors hold out training clips for early stopping; got {len(names)} clip")
+        raise ConfigError(f"the learned predictors hold out training clips for early stopping; got {len(names)} clip")
     held = set(np.random.default_rng(seed).permutation(names)[:max(1, round(0.2 * len(names)))].tolist())
     return train.select([n for n in names if n not in held]), train.select(held)
 
@@ -850,7 +850,7 @@ def _spec(text: str, default_format: str | None) -> tuple[str, Path]:
     if sep and head in FORMATS:
         return head, Path(tail)
     if default_format is None:
-        raise ValueError(f"data {text!r} names no format; write FORMAT:PATH with FORMAT one of "
+        raise ConfigError(f"data {text!r} names no format; write FORMAT:PATH with FORMAT one of "
                          f"{', '.join(FORMATS)}, or pass --format")
     return default_format, Path(text)
 
