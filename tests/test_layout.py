@@ -173,3 +173,13 @@ def test_no_block_of_six_lines_is_repeated_in_the_package(tmp_path):
     for name in ("a", "b"):
         (tmp_path / f"{name}.py").write_text(f"def {name}(x):\n    total = 0\n{body}    return total\n")
     assert "R0801" in _duplicate_blocks(tmp_path)
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_checks_raise_the_projects_errors(module):
+    """Every check raises an error of sparc.errors (each also a builtin), never a bare ValueError
+    or TypeError: one family for callers to catch."""
+    bare = [node.lineno for node in ast.walk(ast.parse(MODULES[module].read_text()))
+            if isinstance(node, ast.Raise) and isinstance(node.exc, ast.Call)
+            and isinstance(node.exc.func, ast.Name) and node.exc.func.id in ("ValueError", "TypeError")]
+    assert not bare, f"{module} raises a bare ValueError/TypeError at lines {bare}"
