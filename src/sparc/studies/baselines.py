@@ -222,9 +222,12 @@ class StepIndexCalibrator(ConformalCalibrator):
 
     event = "step"
 
-    def score_trajectories(self, residuals) -> np.ndarray:
-        """Per-step scores: ``(K, T, N, 2) -> (K, T, 2)`` (paper) or ``(K, T)`` (joint)."""
-        return step_scores(_checked(self, residuals), self.score, self.scales)
+    def score_trajectories(self, residuals, lengths=None) -> np.ndarray:
+        """Per-step scores: ``(K, T, N, 2) -> (K, T, 2)`` (paper) or ``(K, T)`` (joint); ``lengths``
+        checked only (a step after its episode finished has residual 0)."""
+        residuals = _checked(self, residuals)
+        self._lengths(residuals, lengths)
+        return step_scores(residuals, self.score, self.scales)
 
     @property
     def steps(self) -> int:
@@ -270,9 +273,12 @@ class OneStepCalibrator(ConformalCalibrator):
         super().__init__(score)
         self.seed = check_positive_int(seed, "seed", minimum=0)
 
-    def score_trajectories(self, residuals) -> np.ndarray:
-        """Score at one random step of each trajectory: ``(K, T, N, 2) -> (K, 2)`` or ``(K,)``."""
-        per_step = step_scores(_checked(self, residuals), self.score, self.scales)
+    def score_trajectories(self, residuals, lengths=None) -> np.ndarray:
+        """Score at one random step of each trajectory: ``(K, T, N, 2) -> (K, 2)`` or ``(K,)``
+        (``lengths`` checked only, as the trajectory-level calibrator's)."""
+        residuals = _checked(self, residuals)
+        self._lengths(residuals, lengths)
+        per_step = step_scores(residuals, self.score, self.scales)
         k, steps = per_step.shape[:2]
         pick = np.random.default_rng(self.seed).integers(steps, size=k)
         return per_step[np.arange(k), pick]
