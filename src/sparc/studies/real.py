@@ -1,42 +1,15 @@
 """Open-loop forecasting and conformal study on recorded pedestrians: ``RealStudyConfig`` and ``run``.
 
-Every *protocol* cuts the clips into (train, cal, test) folds, fits each predictor of
-:data:`PREDICTORS` on the training clips (learned ones stop early, and the coupled model chooses
-its fallback distance, on held-out training clips), calibrates split-conformal boxes on the
-calibration clips and measures on the test clips; results are pooled over the folds (every test
-clip is in one fold only):
-
-* ``clips``: leave-clips-out, ``folds`` folds stratified by scenario group; fold ``i`` tests, fold
-  ``i + 1`` calibrates, the rest train.
-* ``scenario``: leave-one-scenario-type-out (CITR ``vci_front``, ``vci_back``, ``vci_lat_bi``,
-  ``vci_lat_uni``; DUT ``intersection``, ``roundabout``); the other types train (3/4) and calibrate (1/4).
-* ``scene``: ETH/UCY leave-one-scene-out with its fixed train / val (= cal) / test folders.
-* ``transfer``: train and calibrate on ``train_data`` (3/4, 1/4 of its clips), test on ``test_data``.
-
-Forecasts are mean velocities over the next ``j`` steps; the displacement ``j dt v_hat_j`` is
-compared with the truth at horizons ``K`` (``horizons_s``): RMSE and FDE at ``K``, ADE over
-``j <= K`` (m), also stratified by the centre-to-centre distance to the nearest vehicle at the
-prediction time (:data:`STRATA`). Differences of RMSE between the coupled model and every other
-predictor get paired clip-bootstrap intervals (clips resampled with replacement, the same clips
-for both predictors).
-
-Regions come from the library's calibrators (:class:`sparc.conformal.HorizonCalibrator`) with the
-normalised-max score ``max_{j in J, c} |e_{j,c}| / s_{j,c}`` (``s`` the RMS of the training
-residuals): ``one_step`` (``J = {K}``, the box for the position at ``t + K``) and ``multi_step``
-(``J = 1..K``, boxes for every step up to ``K``; size = the mean area of its boxes
-``(2 j dt R_{j,x})(2 j dt R_{j,y})``). Calibration ``trajectory`` (score ``"horizon"``: one score per
-calibration track, the sup over its prediction times: a new track is covered at all of them with
-probability ``>= 1 - alpha``) or ``step`` (``"horizon_agent"``: one uniformly drawn time per track;
-the track-averaged coverage is ``>= 1 - alpha`` marginally over the draw; ``step_draws`` independent
-draws, their mean area and coverage reported). Coverage intervals are clustered by clip (tracks of
-one clip share the vehicle and each other; ETH/UCY: by track): ``p +- 1.96 sqrt(C / (C - 1) sum_c
-(y_c - p n_c)^2) / n`` over clusters ``c`` with ``y_c`` covered of ``n_c``.
-
-Adaptive conformal inference (Gibbs and Candes 2021) runs on the multi-step region's per-step
-scores with the feedback delay of the horizon, its state either reset at each test track
-(:func:`aci_misses`) or carried across the tracks of a clip in time order
-(:func:`aci_misses_stream`); its long-run miss rate is reported per test group.
-Heavy modules (torch, matplotlib) are imported inside the functions that need them.
+``run(config)`` cuts the clips of ``config.data`` into (train, cal, test) folds by protocol
+(:data:`PROTOCOLS`: leave-clips-out, leave-one-scenario-type-out, ETH/UCY leave-one-scene-out,
+transfer), fits each predictor of :data:`PREDICTORS` on the training clips, calibrates
+split-conformal boxes (:class:`sparc.conformal.HorizonCalibrator`; :data:`REGIONS`,
+:data:`CALIBRATIONS`) on the calibration clips and measures on the test clips: errors at each
+horizon (also by distance to the nearest vehicle, :data:`STRATA`), paired clip-bootstrap
+differences, clip-clustered coverage intervals and adaptive conformal inference. Returns a
+:class:`RealStudyResult` (written by :func:`write_report`). The protocols, scores and intervals
+in full: docs/real_data.md. Bad configs raise :class:`sparc.errors.ConfigError`. Heavy modules
+(torch, matplotlib) are imported inside the functions that need them.
 """
 
 from __future__ import annotations
