@@ -16,6 +16,7 @@ from sparc.systems import FunctionalSystem
 
 # --- FunctionalSystem examples (torch callables, differentiated by torch.func) ----------------------------------
 
+
 def _di_f(x):
     return torch.cat([x[:, 2:], torch.zeros_like(x[:, 2:])], dim=1)
 

@@ -265,6 +265,7 @@ def test_authors_benchmark_end_to_end(tmp_path, model, prefix):
     assert results["scenario"]["pedestrian_model"] == model           # fitted and simulated results keyed on it
     assert json.loads((out / f"{prefix}.json").read_text())["pedestrian_model"] == model
 
+
 def test_authors_benchmark_bad_alphas(tmp_path, capsys):
     from sparc.cli import main
 

@@ -45,7 +45,6 @@ def test_predict_checks_shape(trained):
         model.predict(np.zeros((4, 5, 6), np.float32))
 
 
-
 def test_dataset_split_is_by_trajectory_and_roundtrips(trained, tmp_path):
     scenario, parts, _, _ = trained
     a, b = parts["train"], parts["cal"]

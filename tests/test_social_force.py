@@ -616,6 +616,7 @@ def test_fused_paper_step_is_the_composition_of_the_public_force_functions(agent
     v[80:100] = 0.0                                  # pedestrians at rest
     model = SocialForcePedestrian(config)
     f_veh = vehicle_force(p, v_car, y, v, config=config)
+
     def length(x):  # the kernels' norm
         return np.sqrt(x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1])
 

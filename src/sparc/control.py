@@ -90,7 +90,6 @@ class ReferenceController(Controller):
         return Action(u=obs.u_ref)
 
 
-
 class SPARCController(Controller):
     """SPARC: predict, grow the prediction by the conformal radius, filter ``u_ref``.
 

@@ -668,8 +668,6 @@ _COLUMNS = ["variant", "guarantee", "collision_%", "collision_ci95_%", "coverage
             "cleared_%", "clear_time_s", "infeasible_steps_%", "outside_region", "infeasible", "stopped", "other"]
 
 
-
-
 def _cells(r: dict) -> dict:
     area, causes = r["finite_region_area"], r["collision_causes"]
     area_text = "" if area is None else f"{area:.3f}" + (f" ({r['infinite_region_episodes']} inf)"

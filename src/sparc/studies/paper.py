@@ -454,6 +454,8 @@ def authors_closed_loop(config: PaperStudyConfig) -> ClosedLoopConfig:
     n = config.fit.cal_trajectories
     return ClosedLoopConfig(trajectories=n, certify_trajectories=2 * n, weighting="length",
                             seed=int(np.random.SeedSequence(config.fit.seed).generate_state(8)[7]))
+
+
 def authors_prefix(pedestrian_model: str) -> str:
     """Name stem of the authors' benchmark outputs for a pedestrian model: ``authors`` (paper), ``authors_released``."""
     return "authors" if pedestrian_model == "paper" else f"authors_{pedestrian_model}"

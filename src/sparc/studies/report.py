@@ -28,6 +28,8 @@ def _ol(m: ControllerMetrics, key: str) -> str:
     """Open-/closed-loop coverage of ``m``'s event on the open-loop episodes, ``level [low, high]`` in %."""
     v = (m.open_loop or {}).get(key)
     return "" if v is None else f"{percent(v[0])} [{percent(v[1][0])}, {percent(v[1][1])}]"
+
+
 _NAMES = {"sparc": "SPARC", "sparc_path": "SPARC with the path filter"}
 
 

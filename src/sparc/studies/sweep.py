@@ -365,7 +365,6 @@ _COLUMNS = ["run", "seed", "controller", "score", "alpha", "collisions", "collis
             "relative_%", "coverage_episode_%", "mean_speed_m_s"]
 
 
-
 def _controller_label(name: str, score: str | None, alpha: float | None) -> str:
     if name == "sparc":
         return f"SPARC ({score} score, alpha={alpha:g})"
