@@ -840,15 +840,9 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
     or a half-width is NaN, on exit also where a centre is not finite. Box ``k`` is met at ``q_k + u
     w_k``, ``q_k = p + tau_k v0``, ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get
     the input of the largest margin found by bisection and ``feasible`` False; ``fallback`` where
-    even margin 0 admits none and on ``fault`` rows (``h_out`` NaN there).
-
-    Only the boxes :func:`_misses` keeps are solved for: an interval with ``hi <= min(lower,
-    upper)`` or ``lo >= max(lower, upper)`` neither holds ``clip(u_ref)`` nor moves an end of its
-    component that could be admissible (on the side it lies, the component already reaches past
-    the bound), so ``u`` and ``feasible`` are those of every box. The bisection keeps of those
-    the boxes that exclude something at ``d_safe``: a smaller margin shrinks every piece of
-    :func:`_interval` (each rounded operation is monotonic), so the others exclude nothing, or
-    nothing between the bounds, there either. The clearance is that of every box.
+    even margin 0 admits none and on ``fault`` rows (``h_out`` NaN there). Only the boxes
+    :func:`_misses` keeps are solved for, which gives the answer of every box (why:
+    docs/authors_benchmark.md, "Why pruning boxes is exact").
     """
     batch, k = centre.shape[0], centre.shape[1]
     r, w, h = np.empty((k, 2)), np.empty((k, 2)), np.empty((k, 2))
