@@ -1,3 +1,4 @@
+import dataclasses
 import json
 import re
 
@@ -369,7 +370,14 @@ def test_tiny_study_end_to_end(tmp_path):
     assert 0 <= ref["cleared"] <= 1 and closed["sparc_joint"]["clear_time_s"] >= ref["clear_time_s"] - 1e-9
     recalibrated = doc["recalibration"]["0.15"]
     assert recalibrated["iterations"] >= 1 and recalibrated["certificate"] is None
-    assert recalibrated["deployment"]["config"] == {**RECALIBRATION.to_dict(), "trajectories": 40}
+    # its rollouts seeded from the run's seed (fit.seed) and the recalibration's own
+    assert recalibrated["deployment"]["config"] == {**RECALIBRATION.to_dict(), "trajectories": 40,
+                                                    "seed": config.seeds()["recalibrate"]}
+    other = config.replace(**{"fit.seed": 1})
+    assert other.seeds()["recalibrate"] != config.seeds()["recalibrate"]
+    redrawn = other.replace(recalibration=dataclasses.replace(RECALIBRATION, seed=1))
+    assert redrawn.seeds()["recalibrate"] != other.seeds()["recalibrate"]
+    assert redrawn.seeds()["one_step"] == other.seeds()["one_step"]  # the other stages keep their draws
     assert closed["recalibrated_joint"]["name"] == "sparc_recalibrated"
     assert doc["config"]["fit"]["train"]["epochs"] == 1 and "seed" not in doc["config"]["fit"]["train"]
     assert {c["run"] for c in doc["coupling"]} == {"sparc_joint (closed loop)", "decoupled_joint (closed loop)",

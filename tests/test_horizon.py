@@ -322,3 +322,12 @@ class _Serial:
         future = Future()
         future.set_result(fn(*args, **kwargs))
         return future
+
+
+def test_the_whole_episode_score_checks_the_lengths_it_is_given():
+    """``lengths`` are checked by every score, also ``"horizon"``, which counts every window."""
+    rng = np.random.default_rng(0)
+    cal = HorizonCalibrator("horizon").fit(rng.normal(size=(4, 6, 1, 3, 2)))
+    with pytest.raises(ValueError, match=re.escape("lengths must be whole numbers of steps >= 1; got min 0.0")):
+        cal.conformalize(rng.normal(size=(2, 6, 1, 3, 2)), [0, 3])
+    assert cal.conformalize(rng.normal(size=(2, 6, 1, 3, 2)), [6, 3]).n == 2

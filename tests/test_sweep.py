@@ -78,8 +78,8 @@ def test_old_flat_keys_are_read_as_their_new_names_with_a_warning(old, new, valu
     with pytest.warns(FutureWarning, match=re.escape(f"[sweep] {old} is the old name of {new}")):
         grid = SweepConfig.from_dict({"sweep": {"plot_x": old}, "grid": {old: [value, value + 1]}})
     assert grid.plot_x == new and grid.grid == ((new, (value, value + 1)),)
-    with pytest.warns(FutureWarning), pytest.raises(ConfigError, match=re.escape("'fit.seed' cannot be set in [base]")):
-        SweepConfig.from_dict({"base": {"seed": 3}})
+    with pytest.raises(ConfigError, match=re.escape("'seed' cannot be set in [base]: it is set by")):
+        SweepConfig.from_dict({"base": {"seed": 3}})  # refused under its old name, with no advice to rename it
 
 
 def _nested(dotted: str, value) -> dict:
@@ -257,3 +257,13 @@ def test_killed_worker_loses_and_duplicates_nothing(serial, dask_cluster, tmp_pa
     assert _without_timings(on_dask.results) == _without_timings(result.results)
     rows = (tmp_path / "sweep_table.csv").read_text().splitlines()
     assert len(rows) == 1 + sum(len(doc["controllers"]) for doc in result.results)
+
+
+def test_plot_x_seed_is_the_seeds_axis_not_an_old_name():
+    """``plot_x = "seed"`` plots against the sweep's seeds, read as it is (no warning, not fit.seed)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        config = SweepConfig.from_dict({"sweep": {"plot_x": "seed", "seeds": [0, 1]}, "grid": {"fit.horizon": [1, 2]}})
+    assert config.plot_x == "seed"

@@ -320,10 +320,11 @@ class HorizonCalibrator(ConformalCalibrator):
         if self.scales is None:
             raise IncorrectOrderError("Incorrect method order: call fit before conformalize.")
         residuals = self._residuals(residuals, "residuals")
-        if self.score == "horizon":
+        lengths = self._lengths(residuals, lengths)
+        if self.score == "horizon":  # every window counts: one after its episode finished has residual 0
             return (np.abs(residuals) / self.scales).max(axis=(1, 2, 3, 4))
         k, steps, agents = residuals.shape[:3]
-        windows = np.minimum(self._lengths(residuals, lengths), steps).astype(int)
+        windows = np.minimum(lengths, steps).astype(int)
         if self.weighting == "length":  # every live (window, agent) pair
             live = np.arange(steps)[None, :] < windows[:, None]
             return (np.abs(residuals) / self.scales).max(axis=(3, 4))[live].ravel()

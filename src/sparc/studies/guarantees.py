@@ -100,8 +100,8 @@ class GuaranteeStudyConfig(StudyConfig):
     coupled Gaussian pedestrian. ``alpha``: the table's level; ``sweep_alphas``: the calibration
     plot's (on ``sweep_episodes``, default ``episodes``). ``reach_sigmas``: ``k`` of the reachable
     box ``v_max = max |phi| + k sigma``. ``aci_eta``: ACI's step size. ``recalibration``: the
-    closed-loop calibration of ``recalibrated_joint`` (:data:`RECALIBRATION`; its ``seed`` seeds its
-    rollouts, :meth:`ClosedLoopConfig.seeds`). ``clear_episodes``: episodes recorded per
+    closed-loop calibration of ``recalibrated_joint`` (:data:`RECALIBRATION`; its rollouts are
+    seeded from ``fit.seed`` and its ``seed``, :meth:`seeds`). ``clear_episodes``: episodes recorded per
     controller to measure the time to clear the crosswalk. ``speed_bins``: bins of the reference
     speed for the coupling plot.
     """
@@ -162,9 +162,12 @@ class GuaranteeStudyConfig(StudyConfig):
 
     def seeds(self) -> dict[str, int]:
         """Every stage's seed from the run's one seed ``fit.seed``: the fit's
-        (:func:`sparc.pipeline.stage_seeds`) and this study's one-step draws."""
+        (:func:`sparc.pipeline.stage_seeds`), this study's one-step draws and the recalibration's
+        rollouts (``recalibrate``, from ``fit.seed`` and ``recalibration.seed``, which picks one
+        draw of them for the run)."""
         own = np.random.SeedSequence([self.fit.seed, 4]).generate_state(2)
-        return {**stage_seeds(self.fit.seed), "one_step": int(own[0])}
+        recalibrate = np.random.SeedSequence([self.fit.seed, 4, self.recalibration.seed]).generate_state(1)
+        return {**stage_seeds(self.fit.seed), "one_step": int(own[0]), "recalibrate": int(recalibrate[0])}
 
 
 def _check_crosswalk(scenario, name: str) -> None:
@@ -453,8 +456,9 @@ class _Study:
 
     def _recalibrated(self, alpha: float) -> SPARCController:
         if alpha not in self.recalibrations:
+            recalibration = dataclasses.replace(self.config.recalibration, seed=self.seeds["recalibrate"])
             result = recalibrate_closed_loop(self.fitted, self.scenario, self.filter, "joint", alpha,
-                                             self.config.recalibration, name="sparc_recalibrated",
+                                             recalibration, name="sparc_recalibrated",
                                              certify_result=False, executor=self.executor)
             self.recalibrations[alpha] = result
             self.timings["recalibrate"] = self.timings.get("recalibrate", 0.0) + result.seconds

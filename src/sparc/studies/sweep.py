@@ -118,7 +118,10 @@ def _flatten(table: dict, schema: dict, where: str, prefix: str = "") -> dict:
     """``{"train": {"epochs": 2}}`` -> ``{"train.epochs": 2}``, rejecting keys not in ``schema``."""
     out = {}
     for key, value in table.items():
-        name = _current(prefix + key, where)
+        given = prefix + key
+        if ALIASES.get(given) in _RESERVED:  # an old name of a reserved key: refused under the name given
+            raise ConfigError(f"{given!r} cannot be set in [{where}]: it is set by {_RESERVED[ALIASES[given]]}")
+        name = _current(given, where)
         is_group = any(k.startswith(name + ".") for k in schema)
         if name in _RESERVED:
             raise ConfigError(f"{name!r} cannot be set in [{where}]: it is set by {_RESERVED[name]}")
@@ -241,7 +244,9 @@ class SweepConfig:
                     raise ConfigError(f"[grid] {key} = {v!r}: {exc}") from exc
             grid.append((key, values))
         choices = [k for k, _ in grid] + ["seed"]
-        plot_x = _current(opts["plot_x"], "sweep") if "plot_x" in opts else choices[0]
+        plot_x = opts.get("plot_x", choices[0])
+        if plot_x not in choices:  # an old name of a grid key ("seed" is the seeds' axis, not fit.seed)
+            plot_x = _current(plot_x, "sweep")
         if plot_x not in choices:
             raise ConfigError(f"[sweep] plot_x must be a [grid] key or 'seed'; choose one of "
                               f"{', '.join(map(repr, choices))}; got {plot_x!r}")
