@@ -195,7 +195,7 @@ class ConformalCalibrator:
             return np.full(k, steps)
         lengths = as_array(lengths, "lengths", shape=(k,))
         if np.any(lengths < 1) or np.any(lengths != np.round(lengths)):
-            raise ConfigError(f"lengths must be whole numbers of steps >= 1; got min {lengths.min()!r}")
+            raise ConfigError(f"lengths must be whole numbers of steps >= 1; got min {float(lengths.min())!r}")
         return lengths
 
     def score_trajectories(self, residuals, lengths=None) -> np.ndarray:
