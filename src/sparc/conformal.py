@@ -133,7 +133,7 @@ def weighted_conformal_quantile(scores, weights, alpha: float, test_weight: floa
     weights = as_array(weights, "weights", shape=(len(scores),))
     alpha = check_alpha(alpha)
     if np.any(weights < 0) or not test_weight >= 0:
-        raise ConfigError(f"weights must be >= 0; got min {weights.min()!r} and test_weight {test_weight!r}")
+        raise ConfigError(f"weights must be >= 0; got min {float(weights.min())!r} and test_weight {test_weight!r}")
     order = np.argsort(scores, kind="stable")
     cumulative = np.cumsum(weights[order]) / (weights.sum() + float(test_weight))
     reach = np.nonzero(cumulative >= 1.0 - alpha - RANK_TOLERANCE)[0]
