@@ -35,7 +35,7 @@ class AgentModel(ABC):
         if (not inspect.isabstract(cls) and cls.step is AgentModel.step
                 and cls.sample_velocity is AgentModel.sample_velocity):
             raise ConfigTypeError(f"{cls.__name__} must define sample_velocity (a memoryless model) or step "
-                            "(a model with a state)")
+                                  "(a model with a state)")
 
     def sample_velocity(self, vehicle_position: np.ndarray, vehicle_velocity: np.ndarray,
                         y: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -40,7 +40,7 @@ def _output(label: str, value, symbol: str, shape: tuple) -> np.ndarray:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as exc:
         raise ConfigTypeError(f"{label} must return a numeric array of shape {symbol} = {shape}; "
-                        f"got {type(value).__name__}") from exc
+                              f"got {type(value).__name__}") from exc
     if arr.shape != shape:
         raise ShapeError(f"{label} must have shape {symbol} = {shape}; got {arr.shape}")
     if not np.all(np.isfinite(arr)):

@@ -271,7 +271,7 @@ def _alphas(text: str) -> tuple[float, ...]:
         raise ConfigError(f"--alphas must be comma-separated numbers such as 0.15,0.5; got {text!r}") from None
     if not all(0.0 < a < 1.0 for a in alphas):
         raise ConfigError(f"--alphas must be comma-separated numbers in the open interval (0, 1) such as 0.15,0.5; "
-                         f"got {text!r}")
+                          f"got {text!r}")
     return alphas
 
 
@@ -294,11 +294,11 @@ def _check_out(path: Path, option: str = "--out") -> None:
         if at.is_dir():
             if not os.access(at, os.W_OK | os.X_OK):
                 raise ConfigError(f"{option} must be a directory this user can write into; got {str(path)!r}"
-                                 + ("" if at == path else f", below {str(at)!r}") + ", which is not writable")
+                                  + ("" if at == path else f", below {str(at)!r}") + ", which is not writable")
             return
         what = "a file" if at.exists() else "a broken symbolic link"
         raise ConfigError(f"{option} must be a directory (existing or to be made); got {str(path)!r}"
-                         + (f", which is {what}" if at == path else f", below {str(at)!r}, which is {what}, not a "
+                          + (f", which is {what}" if at == path else f", below {str(at)!r}, which is {what}, not a "
                             "directory"))
 
 
@@ -334,7 +334,7 @@ def _check_scheduler(address: str) -> None:
     else:
         return
     raise ConfigError(f"--scheduler must be {expected}; got {address!r}, where nothing accepts connections "
-                     f"({host}:{port}: {reason})")
+                      f"({host}:{port}: {reason})")
 
 
 def _closed_loop_checks(args) -> None:
@@ -349,9 +349,9 @@ def _closed_loop_checks(args) -> None:
             given = _option(dest) + ("" if value is True else f" {value}")
             if open_loop:
                 raise ConfigError(f"{_option(dest)} configures the closed-loop calibration, which "
-                                 f"--open-loop-calibration turns off; got {given} with --open-loop-calibration")
+                                  f"--open-loop-calibration turns off; got {given} with --open-loop-calibration")
             raise ConfigError(f"{_option(dest)} configures the closed-loop calibration, which --closed-loop turns on; "
-                             f"got {given} without --closed-loop")
+                              f"got {given} without --closed-loop")
 
 
 def check_args(args: argparse.Namespace) -> None:
@@ -390,12 +390,12 @@ def check_args(args: argparse.Namespace) -> None:
         _check_file(args.config, "sparc sweep CONFIG", "sweep", "a sweep file (TOML; docs/sweeps.md)")
         if args.scheduler is not None and args.workers is not None:
             raise ConfigError(f"--workers applies to local processes or a LocalCluster (--cluster local); got "
-                             f"--workers {args.workers} with --scheduler {args.scheduler}, whose workers are the "
-                             "`dask worker` processes started for it")
+                              f"--workers {args.workers} with --scheduler {args.scheduler}, whose workers are the "
+                              "`dask worker` processes started for it")
     if getattr(args, "study", None) == "alarm" and args.pedestrian_model is not None and args.scenario != "authors":
         given = "without --scenario" if args.scenario is None else f"with --scenario {args.scenario}"
         raise ConfigError(f"--pedestrian-model applies to --scenario authors; got --pedestrian-model "
-                         f"{args.pedestrian_model} {given}")
+                          f"{args.pedestrian_model} {given}")
     if args.command == "sweep":
         from sparc.studies.sweep import out_dir
 

@@ -93,16 +93,16 @@ def dask_executor(scheduler: str | None = None, cluster: str | None = None, *, w
     """
     if scheduler is not None and cluster is not None:
         raise ConfigError(f"give a scheduler address or a cluster, not both; got scheduler={scheduler!r}, "
-                         f"cluster={cluster!r}")
+                          f"cluster={cluster!r}")
     if cluster not in (None, "local"):
         raise ConfigError(f"unknown cluster {cluster!r}; choose 'local' (a LocalCluster), or pass the address of "
-                         "a running scheduler as scheduler=")
+                          "a running scheduler as scheduler=")
     check_positive_int(retries, "retries", minimum=0)
     distributed = _distributed()
     if scheduler is not None:
         if workers is not None:
             raise ConfigError(f"workers applies to a LocalCluster; got workers={workers!r} with scheduler "
-                             f"{scheduler!r}, whose workers are the `dask worker` processes started for it")
+                              f"{scheduler!r}, whose workers are the `dask worker` processes started for it")
         return _DaskExecutor(distributed.Client(scheduler), None, retries)
     workers = default_workers() if workers is None else workers
     check_positive_int(workers, "workers")

@@ -246,7 +246,7 @@ class RecordedData:
                           f"dt={self.dt:g} s and give no samples", stacklevel=2)
         if not windows:
             raise ConfigError(f"no track has history + horizon = {need} states at dt={self.dt:g} s; "
-                             f"got {len(tracks)} tracks of at most {max(map(len, tracks), default=0)} states")
+                              f"got {len(tracks)} tracks of at most {max(map(len, tracks), default=0)} states")
         vehicles = np.concatenate(vehicles)
         return Samples(np.concatenate(windows), np.concatenate(targets), np.concatenate(index),
                        np.concatenate(steps), np.isfinite(vehicles[:, :, 0]).any(axis=1), tracks, vehicles)
@@ -595,5 +595,5 @@ def split_by_clip(data: RecordedData, fractions: dict[str, float], *, seed: int 
     empty = [n for n in names if not chosen[n]]
     if empty:
         raise ConfigError(f"splits {empty} would receive no clip: {len(data.clips)} clips are too few for fractions "
-                         f"{dict(fractions)}; each split needs about fraction * clips >= 1")
+                          f"{dict(fractions)}; each split needs about fraction * clips >= 1")
     return {n: data.select(chosen[n]) for n in names}

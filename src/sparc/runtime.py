@@ -125,7 +125,7 @@ class Runtime:
     def _check_rows(self, rows, batch: int) -> np.ndarray:
         if not self.controller.rows_independent:
             raise ConfigError(f"controller {self.controller.name!r} is not rows_independent; it must act for every "
-                             "episode of the batch (rows=None)")
+                              "episode of the batch (rows=None)")
         rows = np.asarray(rows)
         if (rows.ndim != 1 or rows.dtype.kind not in "iu" or (rows.size and (rows[0] < 0 or rows[-1] >= batch))
                 or np.any(np.diff(rows) <= 0)):
@@ -172,5 +172,5 @@ class Runtime:
         if not np.all(np.isfinite(y_next)):
             bad = np.flatnonzero(~np.isfinite(y_next).all(axis=-1)) if y_next.ndim == 2 else []
             raise ConfigError(f"y_next must be finite (the agents' observed positions); got non-finite positions for "
-                             f"agents {list(map(int, bad))}")
+                              f"agents {list(map(int, bad))}")
         self.observe_batch(y_next[None])

@@ -369,7 +369,7 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
             _scalar_input(*rows, u, feasible, active, multiplier)
         return QPSolution(u=u[:, None], feasible=feasible, active=active, multiplier=multiplier)
     raise ConfigError(f"the exact solver handles one constraint or one input; got K={k} constraints and "
-                     f"m={m} inputs (use the 'daqp' backend)")
+                      f"m={m} inputs (use the 'daqp' backend)")
 
 
 def solve_qp_daqp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndarray,
@@ -503,7 +503,7 @@ class SafetyFilter:
         if self.barrier is not None:
             if self.relative_degree != 1:
                 raise ConfigError("a user barrier needs relative_degree=1 (the second-order constraint needs the "
-                                 f"distance's Hessian); got relative_degree={self.relative_degree}")
+                                  f"distance's Hessian); got relative_degree={self.relative_degree}")
             _probe_barrier(self.barrier, self.system)
 
     def constraints(self, x: np.ndarray, region: BoxRegion) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -765,7 +765,7 @@ def closest_allowed(u, lower, upper, lo, hi):
                          f"{lo.shape} and hi {hi.shape}")
     if np.isnan(lo).any() or np.isnan(hi).any():
         raise ConfigError("closest_allowed: the intervals must not be NaN; got "
-                         f"{int(np.isnan(lo).sum() + np.isnan(hi).sum())} NaN ends")
+                          f"{int(np.isnan(lo).sum() + np.isnan(hi).sum())} NaN ends")
     out, feasible = np.empty(u.shape), np.empty(u.shape, bool)
     _closest_rows(u, float(lower), float(upper), lo, hi, out, feasible)
     return out, feasible

@@ -47,8 +47,8 @@ class Scenario(ABC):
     def __new__(cls, *args, **kwargs):
         if not is_dataclass(cls):
             raise ConfigTypeError(f"{cls.__qualname__} must be a dataclass (decorate it with @dataclass(frozen=True, "
-                            "kw_only=True)): a Scenario's fields are the configuration stored with its results; "
-                            "got a plain class")
+                                  "kw_only=True)): a Scenario's fields are the configuration stored with its results; "
+                                  "got a plain class")
         return super().__new__(cls)
 
     @property

@@ -155,7 +155,7 @@ class FunctionalSystem(ControlAffineSystem):
             out = fn(x0)
             if self.autodiff and not isinstance(out, torch.Tensor):
                 raise ConfigTypeError(f"{name}(x) must return a torch.Tensor when position_jacobian is not given "
-                                f"(the callables are differentiated with torch); got {type(out).__name__}")
+                                      f"(the callables are differentiated with torch); got {type(out).__name__}")
             symbol, shape = shapes[name]
             if tuple(np.shape(out)) != shape:
                 raise ShapeError(f"{name}(x) must have shape {symbol} = {shape}; got {tuple(np.shape(out))}")
@@ -164,7 +164,7 @@ class FunctionalSystem(ControlAffineSystem):
                 self.position_jacobian(np.zeros((b, n)))
             except Exception as exc:
                 raise ConfigTypeError("position must be differentiable by torch.func (torch operations, out of place) "
-                                f"when position_jacobian is not given; differentiating it failed: {exc}") from exc
+                                      f"when position_jacobian is not given; differentiating it failed: {exc}") from exc
 
     def _call(self, fn, x: np.ndarray) -> np.ndarray:
         if not self.autodiff:
@@ -207,7 +207,7 @@ class FunctionalSystem(ControlAffineSystem):
         scale = max(1.0, float(np.abs(jac).max(initial=0.0) * np.abs(g).max(initial=0.0)))
         if np.abs(jg).max(initial=0.0) > 1e-9 * scale:
             raise ConfigError("position_acceleration needs a position of relative degree two (dp/dx @ g(x) = 0); "
-                             f"got max |dp/dx @ g(x)| = {np.abs(jg).max():.3g}")
+                              f"got max |dp/dx @ g(x)| = {np.abs(jg).max():.3g}")
         p1, f1 = self._single(self._position), self._single(self._f)
         dw = vmap(jacrev(lambda xi: jacrev(p1)(xi) @ f1(xi)))(torch.as_tensor(x, dtype=torch.float64))
         dw = dw.detach().numpy()

@@ -133,7 +133,7 @@ def pedestrian_speed_bound(agent: CoupledGaussianPedestrian, k: float) -> np.nda
     """
     if not isinstance(agent, CoupledGaussianPedestrian):
         raise ConfigTypeError(f"agent must be a CoupledGaussianPedestrian (its mean bound is derived from its "
-                        f"equations); got {type(agent).__name__}")
+                              f"equations); got {type(agent).__name__}")
     k = check_positive(k, "k", allow_zero=True)
     c = agent.config
     mean = np.array([c.evade_speed + c.keep_away_speed + c.centre_speed,
@@ -396,7 +396,7 @@ class ACIController(_BoxFilterController):
         self.eta = check_positive(eta, "eta")
         if isinstance(calibrator, StepIndexCalibrator):
             raise ConfigTypeError("ACI needs one score per calibration trajectory (a trajectory-level or "
-                            "OneStepCalibrator); got a StepIndexCalibrator")
+                                  "OneStepCalibrator); got a StepIndexCalibrator")
         if calibrator.scores is None:
             raise IncorrectOrderError("Incorrect method order: call conformalize before building an ACIController.")
         self.sorted_scores = np.sort(np.asarray(calibrator.scores, dtype=float), axis=0)
@@ -413,7 +413,7 @@ class ACIController(_BoxFilterController):
     def _radius(self, obs):
         if self.alpha_t is None or len(self.alpha_t) != len(obs.x):
             raise ConfigError(f"ACIController.reset(batch) must be called for this batch of {len(obs.x)} episodes "
-                             f"before act; got state for {None if self.alpha_t is None else len(self.alpha_t)}")
+                              f"before act; got state for {None if self.alpha_t is None else len(self.alpha_t)}")
         return aci_radius(self.sorted_scores, self.scales, self.alpha_t)[:, None, :]
 
     def observe(self, obs, action, y_next):

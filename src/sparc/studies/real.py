@@ -824,7 +824,7 @@ def _spec(text: str, default_format: str | None) -> tuple[str, Path]:
         return head, Path(tail)
     if default_format is None:
         raise ConfigError(f"data {text!r} names no format; write FORMAT:PATH with FORMAT one of "
-                         f"{', '.join(FORMATS)}, or pass --format")
+                          f"{', '.join(FORMATS)}, or pass --format")
     return default_format, Path(text)
 
 

@@ -558,7 +558,7 @@ def main_from_args(args: argparse.Namespace) -> int:
             raise
         except Exception as exc:  # the address accepts connections but no Dask scheduler answers there
             raise ConfigError(f"--scheduler must be the address of a running Dask scheduler; got {args.scheduler!r}, "
-                             f"where connecting failed ({type(exc).__name__}: {str(exc)[:200]})") from None
+                              f"where connecting failed ({type(exc).__name__}: {str(exc)[:200]})") from None
     elif args.cluster is not None:
         _quiet_dask()
         executor = dask_executor(cluster=args.cluster, workers=args.workers)
