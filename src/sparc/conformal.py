@@ -37,7 +37,9 @@ __all__ = [
     "conformal_quantile",
     "conformal_rank",
     "coverage_floor",
+    "draw_windows",
     "weighted_conformal_quantile",
+    "window_scores",
 ]
 
 SCORES = ("paper", "joint")
@@ -107,7 +109,7 @@ def conformal_quantile(scores, alpha: float, *, on_infinite: str = "inf") -> np.
     if k > n:
         if on_infinite == "raise":
             raise ConfigError(f"alpha={alpha} needs at least {math.ceil(1 / alpha) - 1} calibration "
-                             f"scores for a finite region (rank k={k} > n={n})")
+                              f"scores for a finite region (rank k={k} > n={n})")
         return np.full(scores.shape[1:], np.inf)
     return np.partition(scores, k - 1, axis=0)[k - 1]
 
@@ -146,6 +148,19 @@ def check_residuals(residuals, name: str) -> np.ndarray:
     if residuals.shape[-1] != 2 or residuals.shape[0] == 0 or residuals.shape[1] == 0:
         raise ShapeError(f"{name} must have shape (trajectories >= 1, steps >= 1, N, 2); got {residuals.shape}")
     return residuals
+
+
+def window_scores(residuals: np.ndarray, scales: np.ndarray) -> np.ndarray:
+    """The normalised ``k``-step score of each window and agent, ``max_{j,c} |e_{j,c}| / s_{j,c}``:
+    residuals ``(..., k, 2)`` and scales ``(k, 2)`` -> ``(...)``, e.g. ``(K, W, N)``."""
+    return (np.abs(residuals) / scales).max(axis=(-2, -1))
+
+
+def draw_windows(windows: np.ndarray, agents: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """One window ``t_i < windows_i`` and one agent ``n_i < agents`` per episode ``i``, drawn
+    uniformly from ``seed`` (the ``"horizon_agent"`` score's draws): ``(step, agent)``, each ``(K,)``."""
+    rng = np.random.default_rng(seed)
+    return rng.integers(windows), rng.integers(agents, size=len(windows))
 
 
 class ConformalCalibrator:
@@ -327,11 +342,9 @@ class HorizonCalibrator(ConformalCalibrator):
         windows = np.minimum(lengths, steps).astype(int)
         if self.weighting == "length":  # every live (window, agent) pair
             live = np.arange(steps)[None, :] < windows[:, None]
-            return (np.abs(residuals) / self.scales).max(axis=(3, 4))[live].ravel()
-        rng = np.random.default_rng(self.seed)
-        step = rng.integers(windows)
-        agent = rng.integers(agents, size=k)
-        return (np.abs(residuals[np.arange(k), step, agent]) / self.scales).max(axis=(1, 2))  # the drawn pairs only
+            return window_scores(residuals, self.scales)[live].ravel()
+        step, agent = draw_windows(windows, agents, self.seed)
+        return window_scores(residuals[np.arange(k), step, agent], self.scales)  # the drawn pairs only
 
     def conformalize(self, cal_residuals, lengths=None) -> HorizonCalibrator:
         """Compute and keep the calibration scores (``lengths`` as in :meth:`score_trajectories`;

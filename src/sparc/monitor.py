@@ -38,6 +38,7 @@ import bisect
 import numpy as np
 
 from sparc._validation import as_array, check_alpha, check_choice
+from sparc.conformal import draw_windows, window_scores
 from sparc.control import Action, Controller
 from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
@@ -173,13 +174,12 @@ def episode_scores(residuals, lengths, scales, statistic: str = "mean", *, seed:
         raise ConfigError(f"lengths must be whole numbers of steps >= 1, one per episode; got {lengths.tolist()}")
     scales = as_array(scales, "scales", shape=(horizon, 2))
     statistic = check_choice(statistic, "statistic", EPISODE_STATISTICS)
-    per = (np.abs(res) / scales).max(axis=(3, 4))  # (K, W, N)
+    per = window_scores(res, scales)  # (K, W, N)
     live = np.minimum(lengths, windows).astype(int)
     if statistic == "drawn":
         if seed is None:
             raise ConfigTypeError("episode_scores(statistic='drawn') needs seed= for its (step, agent) draws; got None")
-        rng = np.random.default_rng(seed)
-        step, agent = rng.integers(live), rng.integers(agents, size=episodes)
+        step, agent = draw_windows(live, agents, seed)  # as the calibration draws its own
         return per[np.arange(episodes), step, agent]
     valid = np.arange(windows)[None, :] < live[:, None]
     return np.where(valid[:, :, None], per, 0.0).sum(axis=(1, 2)) / (live * agents)
