@@ -181,3 +181,68 @@ def bench_latency(counts=(1, 3, 9), steps: int = 2000, authors_calls: int = 300,
         if authors is not None:
             authors.close()
     return figures
+
+
+def _crowd_controller(kind: str, horizon: int, dt: float, d_safe: float, system):
+    """SPARC with the per-agent coupled forecaster (history 5, its initial weights: the time of a call
+    does not depend on them) and a fixed radius per history length."""
+    from sparc.control import SPARCController
+    from sparc.coupled import CoupledPredictor
+    from sparc.prediction import PerAgentPredictor
+    from sparc.safety import PathFilter, SafetyFilter
+
+    predictor = PerAgentPredictor(CoupledPredictor(history=5, horizon=horizon, dt=dt))
+    filt = SafetyFilter(system=system, d_safe=d_safe) if kind == "cbf" else PathFilter(system=system, d_safe=d_safe)
+    return SPARCController(predictor, np.full((5, horizon, 2), 0.3), filt, dt)
+
+
+def crowd_episode(controller, system, agents: int, steps: int, seed: int) -> np.ndarray:
+    """``steps`` batch-1 decisions among ``agents`` pedestrians walking across a 25 m road at 1.4 m/s
+    (x uniform in [0, 84] m), each leaving at the far side and replaced by a new id at the near one:
+    the seconds of each ``Runtime.act`` with ids, ``(steps,)``."""
+    from sparc.runtime import Runtime
+
+    rng = np.random.default_rng(seed)
+    runtime = Runtime(system, controller)
+    runtime.reset(1, u_prev=np.array([10.0]))
+    y = np.column_stack([rng.uniform(0, 84, agents), rng.uniform(0, 25, agents)])
+    ids, born = list(range(agents)), agents
+    x, out = np.zeros(1), []
+    for _ in range(steps):
+        start = time.perf_counter_ns()
+        u, _ = runtime.act(x, y, [10.0], ids=ids)
+        out.append((time.perf_counter_ns() - start) * 1e-9)
+        y = y + 0.1 * np.column_stack([rng.normal(0, 0.3, agents), 1.4 + rng.normal(0, 0.6, agents)])
+        for i in np.flatnonzero(y[:, 1] > 25):  # crossed: gone, a new person at the near kerb
+            y[i] = rng.uniform(0, 84), 0.0
+            ids[i], born = born, born + 1
+        x = np.asarray(system.step(x[None], u[None], 0.1))[0] % 84
+    return np.array(out)
+
+
+def bench_crowd_latency(counts=(1, 10, 30, 100), steps: int = 1000, figure=None, ratio_target: float = 12.0):
+    """Median and p95 of one ``Runtime.act`` with ids (ms) against the number of agents present, per
+    filter (one-step CBF, path filter on 15-step regions), with the per-agent coupled forecaster; the
+    target ``t(100) <= 12 t(10)`` on medians."""
+    import torch
+
+    from sparc.models import RoadVehicle1D
+
+    torch.set_num_threads(1)
+    system, figures = RoadVehicle1D(lane_y=12.5), []
+    for kind, horizon in FILTERS:
+        medians = {}
+        for n in counts:
+            controller = _crowd_controller(kind, horizon, 0.1, 1.0, system)
+            crowd_episode(controller, system, n, 50, seed=1)  # warm-up: compilation, caches
+            latencies = crowd_episode(controller, system, n, steps, seed=2)
+            medians[n] = med = float(np.median(latencies) * 1e3)
+            p95 = float(np.percentile(latencies, 95) * 1e3)
+            figures.append(figure(f"crowd_latency_{kind}_N{n}", med, "ms", median_ms=med, p95_ms=p95,
+                                  calls=len(latencies), horizon=horizon, agents=n))
+        if 10 in medians and 100 in medians:
+            ratio = medians[100] / medians[10]
+            figures.append(figure(f"crowd_latency_{kind}_ratio_100_10", ratio, "x",
+                                  compared_to=f"crowd_latency_{kind}_N10", ratio=ratio,
+                                  target=f"t(100) <= {ratio_target:g} t(10)", met=bool(ratio <= ratio_target)))
+    return figures

@@ -24,6 +24,9 @@ Prints one JSON object per line per figure, ``{"name", "value", "unit", "compare
 * ``latency``: one robot (batch 1): median and 95th percentile of one ``sparc.runtime.Runtime.act``
   with the one-step CBF and the path filter at N = 1, 3, 9, beside the SPARC authors' released
   controller on the same states where ``--authors-repo`` gives a checkout of their code.
+* ``crowd_latency``: one robot among agents that come and go (``Runtime.act`` with ids, the
+  per-agent coupled forecaster): median and p95 at 1, 10, 30 and 100 agents present, both filters,
+  and the target ``t(100) <= 12 t(10)``.
 
 ``--quick`` runs every group at tiny sizes (well under a minute); its figures say nothing
 about speed, only that the benchmarks work. Timings on a shared machine are noisy: speeds are
@@ -66,6 +69,8 @@ GROUPS = {
     "social_force": tuple(f"social_force_step_{m}_n{n}" for m in ("paper", "released") for n in (1, 3, 9)),
     "path_filter": tuple(f"path_filter_step_n{n}" for n in (1, 3, 9)),
     "latency": tuple(f"latency_{k}_N{n}" for n in (1, 3, 9) for k in ("cbf", "path")),
+    "crowd_latency": tuple(f"crowd_latency_{k}_{n}" for k in ("cbf", "path")
+                           for n in ("N1", "N10", "N30", "N100", "ratio_100_10")),
     "authors_full": ("authors_full_wall_time",),
 }
 #: Groups that run only when named in ``--only`` (``authors_full`` takes about an hour).
@@ -116,6 +121,7 @@ class BenchConfig:
     # batch-1 latency of the runtime (and of the authors' controller, where their checkout is given)
     latency_steps: int = 3_000
     latency_authors_calls: int = 500
+    crowd_latency_steps: int = 1_000
     authors_repo: str | None = None
 
     @classmethod
@@ -132,7 +138,8 @@ class BenchConfig:
                    authors_args=("--pedestrians", "1", "--episodes", "200", "--train-trajectories", "50",
                                  "--epochs", "1", "--open-loop-episodes", "0", "--closed-loop-trajectories", "20"),
                    scaling_episodes=(500, 1_000, 2_000, 4_000), scaling_shard_size=500,
-                   kernel_episodes=200, kernel_repeats=1, latency_steps=100, latency_authors_calls=10)
+                   kernel_episodes=200, kernel_repeats=1, latency_steps=100, latency_authors_calls=10,
+                   crowd_latency_steps=30)
 
     @property
     def shard(self) -> int:
@@ -795,6 +802,10 @@ def _run_group(group: str, cfg: BenchConfig, state: dict) -> list[dict]:
 
         return bench_latency(steps=cfg.latency_steps, authors_calls=cfg.latency_authors_calls,
                              authors_repo=cfg.authors_repo, figure=figure)
+    if group == "crowd_latency":
+        from _latency import bench_crowd_latency
+
+        return bench_crowd_latency(steps=cfg.crowd_latency_steps, figure=figure)
     raise ValueError(f"unknown group {group!r}; choose one of {', '.join(GROUPS)}")
 
 

@@ -20,6 +20,7 @@ FIGURES = {
     *(f"social_force_step_{m}_n{n}" for m in ("paper", "released") for n in (1, 3, 9)),
     *(f"path_filter_step_n{n}" for n in (1, 3, 9)),
     *(f"latency_{k}_N{n}" for n in (1, 3, 9) for k in ("cbf", "path")),
+    *(f"crowd_latency_{k}_{n}" for k in ("cbf", "path") for n in ("N1", "N10", "N30", "N100", "ratio_100_10")),
 }
 FIELDS = {"name", "value", "unit", "compared_to", "ratio", "target", "met"}
 
@@ -76,3 +77,15 @@ def test_authors_reproduced_reads_the_readme_table_and_tests_each_cell(tmp_path)
     (tmp_path / "authors.json").write_text(json.dumps({"studies": {"3": study}}))
     run = check.run_table(tmp_path)
     assert list(run) == [("paper", 3)] and all(v == (10, 1000) for v in run[("paper", 3)].values())
+
+
+def test_the_crowd_benchmark_runs(tmp_path):
+    """``benchmarks/crowd.py --quick``: every controller's row, the calibrated event's coverage for SPARC's."""
+    out = tmp_path / "crowd.json"
+    proc = subprocess.run([sys.executable, str(RUN.parent / "crowd.py"), "--quick", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads(out.read_text())["rows"]
+    assert {"reference", "sparc_path coupled, open loop", "sparc_path constant velocity, open loop"} <= set(rows)
+    assert rows["reference"]["coverage"] is None
+    assert all(0.0 < r["coverage"] <= 1.0 and r["nominal"] == 0.9 for name, r in rows.items() if name != "reference")

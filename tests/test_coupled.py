@@ -134,16 +134,15 @@ def test_choose_gates_pooled_and_every_set_rules():
         choose_gates(sse[0], counts, gates)
 
 
-def test_joint_window_predictor_reads_the_runtime_windows():
+def test_per_agent_predictor_reads_the_runtime_windows():
     """On joint windows (p, v, Y_1..Y_N) it gives each agent's forecast from its own history with the
     controlled vehicle as context: an untrained model is constant velocity, a trained one equals the
-    model on the same histories; it drives the runtime."""
-    from sparc.coupled import JointWindowPredictor
-    from sparc.prediction import HistoryBuffer, joint_state
+    model on the same histories; agents seen for fewer states get the short-history models."""
+    from sparc.prediction import HistoryBuffer, PerAgentPredictor, joint_state
 
     rng = np.random.default_rng(0)
     model = CoupledPredictor(history=4, horizon=3, dt=DT)
-    joint = JointWindowPredictor(model, agents=2)
+    joint = PerAgentPredictor(model)
     buffer = HistoryBuffer(4)
     for _ in range(4):
         windows = buffer.push(joint_state(rng.normal(size=(5, 2)), rng.normal(size=(5, 2)), rng.normal(size=(5, 2, 2))))
@@ -157,20 +156,26 @@ def test_joint_window_predictor_reads_the_runtime_windows():
     direct = model.predict_horizon(y.transpose(0, 2, 1, 3).reshape(10, 4, 2), vehicles).reshape(5, 2, 3, 2)
     np.testing.assert_allclose(joint.predict_horizon(windows), direct, rtol=1e-6)
     np.testing.assert_array_equal(joint.predict(windows), joint.predict_horizon(windows)[:, :, 0])
-    with pytest.raises(ShapeError, match=re.escape("windows must have shape (batch, 4, 8); got (5, 4, 6)")):
-        joint.predict(np.zeros((5, 4, 6)))
+    short = joint.predict_agents(windows, np.array([[1, 2]] * 5))  # standing still; constant velocity
+    np.testing.assert_array_equal(short[:, 0], 0.0)
+    np.testing.assert_allclose(short[:, 1], np.repeat(cv[:, 1, None], 3, axis=1), rtol=1e-6)
+    assert np.isnan(joint.predict_agents(windows, np.array([[0, 4]] * 5))[:, 0]).all()  # an empty slot
+    with pytest.raises(ShapeError, match=re.escape("windows must be (batch, 4, 4 + 2N) and age (batch, N); got "
+                                                   "(5, 4, 6) and (5, 2)")):
+        joint.predict_agents(np.zeros((5, 4, 6)), np.ones((5, 2), int))
 
 
-def test_joint_window_predictor_drives_the_runtime():
+def test_per_agent_predictor_drives_the_runtime():
     from sparc.control import SPARCController
-    from sparc.coupled import JointWindowPredictor
     from sparc.models import RoadVehicle1D
+    from sparc.prediction import PerAgentPredictor
     from sparc.runtime import Runtime
     from sparc.safety import PathFilter
 
     system = RoadVehicle1D(lane_y=0.0)
-    joint = JointWindowPredictor(CoupledPredictor(history=4, horizon=5, dt=DT), agents=1)
-    runtime = Runtime(system, SPARCController(joint, np.full((5, 2), 0.2), PathFilter(system=system, d_safe=1.0), DT))
+    joint = PerAgentPredictor(CoupledPredictor(history=4, horizon=5, dt=DT))
+    runtime = Runtime(system, SPARCController(joint, np.full((4, 5, 2), 0.2), PathFilter(system=system, d_safe=1.0),
+                                              DT))
     runtime.reset()
-    u, step = runtime.act([0.0], [[8.0, 0.0]], [15.0])  # a person standing on the road 8 m ahead
+    u, step = runtime.act([0.0], [[8.0, 0.0]], [15.0], ids=["person"])  # standing on the road 8 m ahead
     assert step.feasible and u[0] < 15.0

@@ -132,17 +132,17 @@ def test_fit_from_data_alone_takes_its_description():
 
 
 def test_a_fit_of_the_previous_format_is_refused_by_its_version(fitted, tmp_path):
-    """Version 2 fits stored ``train.seed`` (overwritten by the stage seed); such a file is refused by
-    its header, not read as a fit whose config never equals a study's."""
+    """Version 3 fits held only the MLP, without the predictor's kind; such a file is refused by its
+    header, not read as a fit whose predictor cannot be rebuilt."""
     from sparc._io import write_checked
     from sparc.pipeline import FITTED_VERSION
 
     payload = fitted.save(tmp_path / "now.sparc").read_bytes().partition(b"\n")[2]
-    path = write_checked(tmp_path / "old.sparc", "fitted", 2, payload)
-    with pytest.raises(FileFormatError, match=re.escape(f"{path} has fitted format version 2; this SPARC reads "
+    path = write_checked(tmp_path / "old.sparc", "fitted", 3, payload)
+    with pytest.raises(FileFormatError, match=re.escape(f"{path} has fitted format version 3; this SPARC reads "
                                                         f"version {FITTED_VERSION}")):
         FittedSPARC.load(path)
-    assert FITTED_VERSION == 3 and FittedSPARC.load(tmp_path / "now.sparc").config == fitted.config
+    assert FITTED_VERSION == 4 and FittedSPARC.load(tmp_path / "now.sparc").config == fitted.config
 
 
 def test_the_fit_config_holds_one_seed(fitted):

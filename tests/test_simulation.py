@@ -292,9 +292,9 @@ def test_episodes_whose_results_are_final_are_dropped_without_changing_a_number(
     sizes = []
     act_batch = Runtime.act_batch
 
-    def spy(self, x, y, u_ref, *, rows=None):
+    def spy(self, x, y, u_ref, *, rows=None, present=None):
         sizes.append(len(x) if rows is None else len(rows))
-        return act_batch(self, x, y, u_ref, rows=rows)
+        return act_batch(self, x, y, u_ref, rows=rows, present=present)
 
     monkeypatch.setattr(Runtime, "act_batch", spy)
     for ctl in controllers:

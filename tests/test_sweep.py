@@ -65,7 +65,8 @@ def test_unknown_key_lists_the_allowed_ones():
         SweepConfig.from_dict({"grid": {"gama": [1.0]}})
     assert "gamma, " in msg and "scenario.*" in msg and "fit.*" in msg and "seed" not in msg.replace("fit.*", "")
     with pytest.raises(ConfigError, match=re.escape("unknown key 'fit.epochs' in [base]; allowed: "
-                                                    "fit.cal_trajectories, fit.history, fit.horizon, fit.train.*")):
+                                                    "fit.cal_trajectories, fit.history, fit.horizon, fit.predictor, "
+                                                    "fit.train.*")):
         SweepConfig.from_dict({"base": {"fit": {"epochs": 2}}})
 
 

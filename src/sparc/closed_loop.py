@@ -161,10 +161,17 @@ def quantile_spread(scores, alpha: float, episodes: int | None = None) -> float:
     ``episodes < n`` episodes (dependent within one) count as ``episodes`` independent ones:
     ``d = ceil(sqrt(episodes alpha (1 - alpha)) n / episodes)``.
 
+    NaN scores (an episode without a pair of a class, :class:`sparc.conformal.AgentCalibrator`)
+    are left out of their column.
+
     >>> round(quantile_spread(np.arange(1.0, 1001.0), 0.15), 4)
     0.0141
     """
-    s = np.sort(np.asarray(scores, dtype=float), axis=0)
+    s = np.asarray(scores, dtype=float)
+    if s.ndim == 2 and np.isnan(s).any():
+        return max((quantile_spread(c[~np.isnan(c)], alpha, episodes) for c in s.T if (~np.isnan(c)).any()),
+                   default=math.inf)
+    s = np.sort(s, axis=0)
     n = s.shape[0]
     k = conformal_rank(n, check_alpha(alpha))
     if k > n:
@@ -387,6 +394,9 @@ def recalibrate(scenario: Scenario, predictor: Predictor, calibrator: ConformalC
         raise ConfigError(f"beta must be in (0, 1]; got {beta!r}")
     if calibrator.scores is None:
         raise ConfigError("calibrator must be conformalized (open loop) before recalibrate; got one without scores")
+    if robust and calibrator.score == "agent":
+        raise ConfigError("robust recalibration needs one score distribution; the agent score has one per history "
+                          "length: use robust=False")
     draw_seed = seed if draw_seed is None else draw_seed
     one_step = not calibrator.multi_step  # its regions are applied at every step
 

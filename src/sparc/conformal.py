@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import copy
 import math
+import warnings
+from typing import NamedTuple
 
 import numpy as np
 
@@ -27,6 +29,8 @@ from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, Shap
 from sparc.regions import BoxRegion, horizon_boxes
 
 __all__ = [
+    "AgentCalibrator",
+    "AgentResiduals",
     "RANK_TOLERANCE",
     "SCORES",
     "SPREAD_QUANTILE",
@@ -410,9 +414,156 @@ class HorizonCalibrator(ConformalCalibrator):
         return cal
 
 
+class AgentResiduals(NamedTuple):
+    """Per-agent ``k``-step errors of agents that come and go: ``errors: (K, W, N, k, 2)`` (m/s;
+    NaN where the slot is empty at the window's step or its agent was no longer seen ``j`` steps
+    on) and ``age: (K, W, N)``, the states the slot's agent had been seen for at the window's step
+    (0: empty); :func:`sparc.data.agent_residuals`."""
+
+    errors: np.ndarray
+    age: np.ndarray
+
+
+class AgentCalibrator:
+    """Per-agent ``k``-step regions, one calibration per history length: agents that come and go.
+
+    An agent seen for ``a`` states is forecast by the model for that history length
+    (:class:`sparc.prediction.PerAgentPredictor`); class ``c = min(a, C)``, ``C`` = ``classes``.
+    Each class has its own scales ``s_c: (k, 2)`` (RMS on the training split) and scores: per
+    calibration episode, one ``(window, agent)`` pair of the class drawn uniformly among those
+    whose agent was seen at the next step (``seed``), scored ``max_{j,c} |e_{j,c}| / s_{c,j,c}``
+    over the horizons ``j`` at which it was still seen. Radii ``q_c s_c``: ``(C, k, 2)`` m/s.
+
+    Guarantee (``"agent"``): in a new episode exchangeable with the calibration ones, a pair of
+    class ``c`` drawn the same way lies in its ``k`` boxes (as far as its agent is seen) with
+    probability ``>= 1 - alpha``, for every class: split conformal on one score per episode,
+    episodes independent. An episode without a pair of the class has no score for it
+    (``scores[i, c]`` NaN), so the bound is conditional on the class occurring. Residuals:
+    :class:`AgentResiduals`.
+    """
+
+    score = "agent"
+    event = "agent"
+    multi_step = True
+
+    def __init__(self, classes: int, *, seed: int):
+        self.classes = check_positive_int(classes, "classes")
+        self.seed = check_positive_int(seed, "seed", minimum=0)
+        self.scales: np.ndarray | None = None  # (C, k, 2)
+        self.scores: np.ndarray | None = None  # (K, C), NaN where an episode has no pair of the class
+
+    def _check(self, residuals, name: str) -> AgentResiduals:
+        if not isinstance(residuals, AgentResiduals):
+            raise ConfigTypeError(f"{name} must be sparc.conformal.AgentResiduals (errors, age) of a per-agent "
+                                  f"predictor (sparc.data.agent_residuals); got {type(residuals).__name__}")
+        errors, age = np.asarray(residuals.errors, dtype=float), np.asarray(residuals.age)
+        if errors.ndim != 5 or errors.shape[-1] != 2 or age.shape != errors.shape[:3]:
+            raise ShapeError(f"{name} must hold errors (K, W, N, k, 2) and age (K, W, N); got {errors.shape} and "
+                             f"{age.shape}")
+        return AgentResiduals(errors, age)
+
+    def _class(self, age: np.ndarray) -> np.ndarray:
+        """Class index ``min(a, C) - 1`` of each pair, -1 for an empty slot."""
+        return np.where(age > 0, np.minimum(age, self.classes) - 1, -1)
+
+    def fit(self, train_residuals: AgentResiduals) -> AgentCalibrator:
+        """Fix the scales ``s_c`` of every class from the finite training errors."""
+        errors, age = self._check(train_residuals, "train_residuals")
+        cls = self._class(age)
+        scales = np.empty((self.classes,) + errors.shape[3:])
+        for c in range(self.classes):
+            e = errors[cls == c]  # (S, k, 2)
+            count = np.isfinite(e).sum(axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scales[c] = np.sqrt(np.nansum(e ** 2, axis=0) / count)
+            if not np.all(scales[c] > 0):
+                seen = f"{c + 1}{' or more' if c + 1 == self.classes else ''}"
+                raise ConfigError(f"training residuals of agents seen for {seen} states must not vanish at any "
+                                  f"horizon or coordinate; got RMS {scales[c].tolist()} from {int(count.min())} errors")
+        self.scales = scales
+        return self
+
+    def pair_scores(self, residuals: AgentResiduals) -> tuple[np.ndarray, np.ndarray]:
+        """``(scores, classes)``, each ``(K, W, N)``: the normalised score of every pair over its
+        horizons still seen (NaN where none is) and its class (-1: empty slot)."""
+        if self.scales is None:
+            raise IncorrectOrderError("Incorrect method order: call fit before conformalize.")
+        errors, age = self._check(residuals, "residuals")
+        if errors.shape[3:] != self.scales.shape[1:]:
+            raise ShapeError(f"residuals must have k = {self.scales.shape[1]} horizons; got errors {errors.shape}")
+        cls = self._class(age)
+        scaled = np.abs(errors) / self.scales[np.maximum(cls, 0)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN pair: no horizon seen
+            scores = np.nanmax(scaled.reshape(scaled.shape[:3] + (-1,)), axis=3)
+        return np.where(cls >= 0, scores, np.nan), cls
+
+    def conformalize(self, cal_residuals: AgentResiduals, lengths=None) -> AgentCalibrator:
+        """One drawn pair per episode and class (class docstring); ``lengths`` are not needed
+        (steps after an episode finished hold NaN errors)."""
+        scores, cls = self.pair_scores(cal_residuals)
+        k = scores.shape[0]
+        flat, cls = scores.reshape(k, -1), cls.reshape(k, -1)
+        u = np.random.default_rng(self.seed).random((k, self.classes))
+        self.scores = np.full((k, self.classes), np.nan)
+        for c in range(self.classes):
+            eligible = (cls == c) & np.isfinite(flat)
+            count = eligible.sum(axis=1)
+            pick = np.minimum((u[:, c] * count).astype(np.int64), np.maximum(count - 1, 0))  # the pick-th eligible
+            index = np.argmax(np.cumsum(eligible, axis=1) > pick[:, None], axis=1)
+            self.scores[:, c] = np.where(count > 0, flat[np.arange(k), index], np.nan)
+        return self
+
+    def reconformalized(self, residuals, lengths=None, *, seed: int | None = None,
+                        weighting: str | None = None) -> AgentCalibrator:
+        """A copy, scales kept, conformalized on other residuals with draws from ``seed``."""
+        if weighting not in (None, "episode"):
+            raise ConfigError(f"the agent score draws one pair per episode and class; got weighting={weighting!r}")
+        new = AgentCalibrator(self.classes, seed=self.seed if seed is None else seed)
+        new.scales = self.scales
+        return new.conformalize(residuals)
+
+    def _conformalized(self) -> np.ndarray:
+        if self.scores is None:
+            raise IncorrectOrderError("Incorrect method order: call conformalize before using the calibration.")
+        return self.scores
+
+    @property
+    def n(self) -> int:
+        """Calibration episodes (those with a pair of a class may be fewer: :attr:`counts`)."""
+        return int(self._conformalized().shape[0])
+
+    @property
+    def counts(self) -> np.ndarray:
+        """Scores of each class, ``(C,)``."""
+        return np.isfinite(self._conformalized()).sum(axis=0)
+
+    def radius(self, alpha: float, *, on_infinite: str = "inf") -> np.ndarray:
+        """Half-widths ``(C, k, 2)`` in m/s: ``q_c s_c`` per class, ``q_c`` the conformal quantile
+        of the class's scores (``inf`` where they are too few for ``alpha``)."""
+        q = np.array([conformal_quantile(column[np.isfinite(column)], alpha, on_infinite=on_infinite)
+                      if np.isfinite(column).any() else np.inf for column in self._conformalized().T])
+        return q[:, None, None] * self.scales
+
+    def to_dict(self) -> dict:
+        self._conformalized()
+        return {"score": self.score, "classes": self.classes, "seed": self.seed, "scales": self.scales.tolist(),
+                "scores": np.where(np.isfinite(self.scores), self.scores, -1.0).tolist()}
+
+    @classmethod
+    def from_dict(cls, state: dict) -> AgentCalibrator:
+        cal = cls(state["classes"], seed=state["seed"])
+        cal.scales = as_array(state["scales"], "scales", ndim=3)
+        scores = as_array(state["scores"], "scores", ndim=2)
+        cal.scores = np.where(scores >= 0, scores, np.nan)
+        return cal
+
+
 def calibrator_from_dict(state: dict) -> ConformalCalibrator:
     """A stored calibrator (:meth:`ConformalCalibrator.to_dict`) of the class whose scores hold its
     score."""
+    if state.get("score") == AgentCalibrator.score:
+        return AgentCalibrator.from_dict(state)
     for cls in (ConformalCalibrator, HorizonCalibrator):
         if state.get("score") in cls.SCORES:
             return cls.from_dict(state)

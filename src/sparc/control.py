@@ -23,13 +23,18 @@ __all__ = ["Observation", "Action", "Controller", "ReferenceController", "SPARCC
 
 class Observation(NamedTuple):
     """What a controller sees at step ``t``: states ``x: (batch, n)``, agents ``y: (batch, N, 2)``,
-    the joint history window ``(batch, H, F)`` and the reference control ``u_ref: (batch, m)``."""
+    the joint history window ``(batch, H, F)`` and the reference control ``u_ref: (batch, m)``;
+    for agents that come and go (:mod:`sparc.tracks`), ``present: (batch, N)`` bool (None: every
+    slot holds an agent; empty slots are NaN in ``y`` and the window) and ``age: (batch, N)``, the
+    states each slot's agent has been seen for, this one included (0: empty)."""
 
     t: int
     x: np.ndarray
     y: np.ndarray
     window: np.ndarray
     u_ref: np.ndarray
+    present: np.ndarray | None = None
+    age: np.ndarray | None = None
 
 
 class Action(NamedTuple):
@@ -95,7 +100,10 @@ class SPARCController(Controller):
 
     Region for agent ``i`` at horizon ``j`` (``j = 1`` for the paper's one-step regions):
     ``Y_t + j dt (v_hat_j + [-R_j, R_j])``, with ``v_hat = predictor(Z window)`` and radius ``R``
-    of shape ``(2,)`` or, for a :class:`sparc.prediction.HorizonPredictor`, ``(k, 2)`` (m/s). The
+    of shape ``(2,)`` or, for a :class:`sparc.prediction.HorizonPredictor`, ``(k, 2)`` (m/s); for
+    a :class:`sparc.prediction.PerAgentPredictor` (agents that come and go), ``(H, k, 2)``: agent
+    ``i`` seen for ``a`` states gets ``R[min(a, H) - 1]``, and only the agents present are kept
+    out of (:class:`sparc.conformal.AgentCalibrator`). The
     filter (the CBF-QP :class:`sparc.safety.SafetyFilter`, or :class:`sparc.safety.PathFilter`,
     which is told that box ``j`` holds its agent ``j dt`` ahead) keeps out of every box;
     ``action.region`` is the one-step box (for coverage). ``R = 0`` is the vanilla CBF on the
@@ -111,12 +119,18 @@ class SPARCController(Controller):
         self.predictor = predictor
         horizon = getattr(predictor, "horizon", 1)
         radius = as_array(radius, "radius", finite=False)
-        if radius.shape not in ((2,), (horizon, 2)):
+        self.per_agent = getattr(predictor, "per_agent", False)
+        if self.per_agent:
+            shape = (predictor.classes, horizon, 2)
+            if radius.shape != shape:
+                raise ConfigError(f"radius must have shape (history lengths, horizon, 2) = {shape} for a per-agent "
+                                  f"predictor (one radius per history length); got {radius.shape}")
+        elif radius.shape not in ((2,), (horizon, 2)):
             raise ConfigError(f"radius must have shape (2,) or (horizon, 2) = ({horizon}, 2); got {radius.shape}")
-        self.radius = radius.reshape(-1, 2)
+        self.radius = radius if self.per_agent else radius.reshape(-1, 2)
         if np.any(np.isnan(self.radius)) or np.any(self.radius < 0):
             raise ConfigError(f"radius must be >= 0 (inf allowed); got {self.radius}")
-        self.horizon = self.radius.shape[0]
+        self.horizon = self.radius.shape[-2]
         self.filter = safety_filter
         self.dt = check_positive(dt, "dt")
         self.history = predictor.history
@@ -137,6 +151,12 @@ class SPARCController(Controller):
         return cls(predictor, np.zeros(2), safety_filter, dt, name="vanilla_cbf")
 
     def act(self, obs):
+        if self.per_agent:
+            return self._act_per_agent(obs)
+        if obs.present is not None and not obs.present.all():
+            raise ConfigError(f"{type(self.predictor).__name__} forecasts a fixed set of N agents jointly and cannot "
+                              "forecast a changing set (some slots are empty at this step); use a per-agent predictor "
+                              "(sparc.prediction.PerAgentPredictor, e.g. around sparc.coupled.CoupledPredictor)")
         if self.horizon == 1:
             region = BoxRegion(obs.y + self.dt * self.predictor.predict(obs.window), self.dt * self.radius[0])
             result = self.filter(obs.x, obs.u_ref, region, lead_time=np.full(obs.y.shape[1], self.dt))
@@ -147,3 +167,20 @@ class SPARCController(Controller):
         boxes = BoxRegion(centre.reshape(batch, agents * self.horizon, 2), np.tile(half, (agents, 1)))
         result = self.filter(obs.x, obs.u_ref, boxes, lead_time=np.tile(self._lead, agents))
         return Action(u=result.u, region=BoxRegion(centre[:, :, 0], half[0]), filter=result, horizon_region=region)
+
+    def _act_per_agent(self, obs):
+        """The regions of the agents present, each by its history length (class docstring)."""
+        batch, agents = obs.y.shape[:2]
+        age = np.full((batch, agents), obs.t + 1) if obs.age is None else obs.age
+        present = age > 0
+        velocity = self.predictor.predict_agents(obs.window, age)  # (batch, N, k, 2), NaN where empty
+        region = horizon_boxes(obs.y, velocity, self.dt, np.zeros((self.horizon, 2)))
+        classes = np.clip(np.minimum(age, self.radius.shape[0]) - 1, 0, None)
+        half = self._lead[:, None] * self.radius[classes]  # (batch, N, k, 2): j dt R_j of each agent's class
+        region = BoxRegion(region.centre, half)
+        k = self.horizon
+        boxes = BoxRegion(region.centre.reshape(batch, agents * k, 2), half.reshape(batch, agents * k, 2))
+        result = self.filter(obs.x, obs.u_ref, boxes, lead_time=np.tile(self._lead, agents),
+                             present=np.repeat(present, k, axis=1))
+        return Action(u=result.u, region=BoxRegion(region.centre[:, :, 0], half[:, :, 0]), filter=result,
+                      horizon_region=region if k > 1 else None)

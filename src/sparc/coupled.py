@@ -29,6 +29,7 @@ PyTorch is imported here only, the module that holds these MLPs.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -38,11 +39,12 @@ import torch
 from torch import nn
 
 from sparc._validation import check_positive, check_positive_int
-from sparc.errors import ConfigError, ConfigTypeError, ShapeError
+from sparc.errors import ConfigError, ShapeError
 from sparc.gating import choose_gates
+from sparc.prediction import ConstantVelocity
 
 __all__ = ["INTERACTION_FEATURES", "constant_velocity", "kalman_cv", "ego_rotation", "interaction_features",
-           "nearest_distance", "CoupledConfig", "CoupledPredictor", "JointWindowPredictor", "FitReport", "fit_coupled"]
+           "nearest_distance", "CoupledConfig", "CoupledPredictor", "FitReport", "fit_coupled", "fit_gated"]
 
 #: Names of the per-vehicle features ``f_m`` (fixed scalings, no fitted statistics).
 INTERACTION_FEATURES = ("distance/10m", "time_to_closest/tau_max", "closest_distance/10m", "w*direction_x",
@@ -62,10 +64,9 @@ def _check(history: np.ndarray, vehicles: np.ndarray | None) -> tuple[np.ndarray
 
 
 def constant_velocity(history: np.ndarray, horizon: int, dt: float) -> np.ndarray:
-    """``v_hat_j = (Y_t - Y_{t-1}) / dt`` for ``j = 1..k``: ``(S, H, 2) -> (S, k, 2)``."""
-    history, _ = _check(history, None)
-    v = (history[:, -1] - history[:, -2]) / check_positive(dt, "dt")
-    return np.repeat(v[:, None], check_positive_int(horizon, "horizon"), axis=1)
+    """``v_hat_j = (Y_t - Y_{t-1}) / dt`` for ``j = 1..k``: ``(S, H, 2) -> (S, k, 2)``
+    (:class:`sparc.prediction.ConstantVelocity`)."""
+    return ConstantVelocity(horizon, dt).predict_horizon(history)
 
 
 def kalman_cv(history: np.ndarray, horizon: int, dt: float, *, accel_std: float = 1.0,
@@ -269,35 +270,29 @@ class CoupledPredictor(nn.Module):
         self.set_gate(choice["d_star"], fallback)
         return choice
 
+    def state(self) -> tuple[dict, dict]:
+        r"""``(architecture, weights)`` of this model and its fallback, for a saved fit: JSON-ready
+        settings (history, horizon, dt, config, gate) and the tensors' ``state_dict``\ s."""
+        def settings(m):
+            return {"history": m.history, "horizon": m.horizon, "dt": m.dt,
+                    "config": {**dataclasses.asdict(m.config), "hidden": list(m.config.hidden),
+                               "gates": [float(g) for g in m.config.gates]}}
+        meta = {**settings(self), "gate": self.gate.tolist(),
+                "fallback": None if self.fallback is None else settings(self.fallback)}
+        return meta, self.state_dict()  # the fallback, a submodule, included
 
-class JointWindowPredictor:
-    """A forecaster of pedestrian histories as a :class:`sparc.prediction.Predictor` on the joint
-    windows the runtime and the simulator keep, ``Z = (p, v, Y_1..Y_N)``: ``(batch, H, 4 + 2N)``.
-
-    Agent ``i``'s history is ``Y_i`` over the window, ``(batch, H, 2)``; the controlled vehicle at
-    the window's last step, ``(p, v)``, is its one vehicle. ``predict_horizon -> (batch, N, k, 2)``,
-    ``predict`` the first step ``(batch, N, 2)``; so a :class:`CoupledPredictor` fitted on recorded
-    crowds drives :class:`sparc.control.SPARCController` and :class:`sparc.runtime.Runtime`.
-    """
-
-    def __init__(self, model: CoupledPredictor, agents: int):
-        if not isinstance(model, CoupledPredictor):
-            raise ConfigTypeError(f"model must be a sparc.coupled.CoupledPredictor; got {type(model).__name__}")
-        self.model, self.agents = model, check_positive_int(agents, "agents")
-        self.history, self.horizon = model.history, model.horizon
-
-    def predict_horizon(self, windows: np.ndarray) -> np.ndarray:
-        windows = np.asarray(windows, dtype=np.float64)
-        batch, n = len(windows), self.agents
-        if windows.ndim != 3 or windows.shape[1:] != (self.history, 4 + 2 * n):
-            raise ShapeError(f"windows must have shape (batch, {self.history}, {4 + 2 * n}); got {windows.shape}")
-        history = windows[:, :, 4:].reshape(batch, self.history, n, 2).transpose(0, 2, 1, 3)
-        vehicle = np.repeat(windows[:, -1, None, :4], n, axis=0)  # (batch N, 1, 4): the same vehicle for each agent
-        out = self.model.predict_horizon(history.reshape(batch * n, self.history, 2), vehicle)
-        return out.reshape(batch, n, self.horizon, 2)
-
-    def predict(self, windows: np.ndarray) -> np.ndarray:
-        return self.predict_horizon(windows)[:, :, 0]
+    @classmethod
+    def from_state(cls, meta: dict, weights: dict) -> "CoupledPredictor":
+        """Inverse of :meth:`state`."""
+        def build(m):
+            config = CoupledConfig(**{**m["config"], "hidden": tuple(m["config"]["hidden"]),
+                                      "gates": tuple(m["config"]["gates"])})
+            return cls(history=m["history"], horizon=m["horizon"], dt=m["dt"], config=config)
+        model = build(meta)
+        if meta["fallback"] is not None:
+            model.set_gate(np.asarray(meta["gate"], dtype=float), build(meta["fallback"]))
+        model.load_state_dict(weights)
+        return model.eval()
 
 
 @dataclass(frozen=True)
@@ -363,3 +358,16 @@ def fit_coupled(history, vehicles, targets, val: tuple, *, dt: float, config: Co
     model.load_state_dict(best_state)
     model.eval()
     return model, FitReport(curve, val_curve, best_epoch, time.perf_counter() - start, n)
+
+
+def fit_gated(train: tuple, val: tuple, *, dt: float, config: CoupledConfig = CoupledConfig()
+              ) -> tuple[CoupledPredictor, dict]:
+    """The coupled model with its vehicle-free fallback: both trained on ``train = (history, vehicles,
+    targets)`` with early stopping on ``val`` (held-out trajectories), the fallback distances
+    ``d_star_j`` chosen on ``val`` (:meth:`CoupledPredictor.choose_gate`). Returns the gated model
+    and the two fits' reports with the gate choice."""
+    free, free_report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=False))
+    model, report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=True))
+    choice = model.choose_gate(*val, fallback=free)
+    return model, {"coupled": report.to_dict(), "vehicle_free": free_report.to_dict(),
+                   "gate": {k: np.asarray(v).tolist() for k, v in choice.items()}}

@@ -16,12 +16,13 @@ import numpy as np
 from sparc._compiled import kernel
 from sparc._io import read_checked, write_checked
 from sparc._validation import check_positive, check_positive_int
+from sparc.conformal import AgentResiduals
 from sparc.control import ReferenceController
 from sparc.errors import ConfigError, FileFormatError
 from sparc.scenarios import Scenario
 from sparc.simulation import Trajectories, simulate
 
-__all__ = ["TrajectoryDataset", "collect", "residuals"]
+__all__ = ["TrajectoryDataset", "agent_ages", "agent_residuals", "agent_samples", "collect", "residuals"]
 
 DATASET_VERSION = 1
 
@@ -110,11 +111,14 @@ def collect(scenario: Scenario, trajectories: int, *, seed: int = 0, progress: b
     return TrajectoryDataset(result.trajectories, scenario.dt, scenario.to_dict(), scenario.agent.to_dict())
 
 
-def residuals(predictor, dataset: TrajectoryDataset, *, one_step: bool = False) -> np.ndarray:
+def residuals(predictor, dataset: TrajectoryDataset, *, one_step: bool = False) -> np.ndarray | AgentResiduals:
     """Prediction errors ``dY/dt - predictor(window)`` over whole trajectories: ``(K, T, N, 2)``,
     or for a :class:`sparc.prediction.HorizonPredictor` ``(K, T - k + 1, N, k, 2)`` (with
     ``one_step``: its one-step forecasts' errors at every step, ``(K, T, N, 2)``); zero at steps
-    after an episode finished."""
+    after an episode finished. For a per-agent predictor (agents that come and go), its
+    :func:`agent_residuals`."""
+    if getattr(predictor, "per_agent", False):
+        return agent_residuals(predictor, dataset)
     horizon = None if one_step else getattr(predictor, "horizon", None)
     if horizon is None:
         windows, targets = dataset.windows(predictor.history)
@@ -150,3 +154,54 @@ def _horizon_samples(z, y, dt, windows, targets):
                 for j in range(1, horizon + 1):
                     for a in range(2):
                         targets[k, t, n, j - 1, a] = (y[k, t + j, n, a] - y[k, t, n, a]) / (j * dt)
+
+
+def agent_ages(agent_position: np.ndarray) -> np.ndarray:
+    """States each slot's agent has been seen for at every step, ``(K, T+1, N)`` (0: empty slot,
+    NaN position), from ``agent_position: (K, T+1, N, 2)``: a slot present at consecutive steps
+    holds one agent (:meth:`sparc.scenarios.Scenario.turnover`)."""
+    present = np.isfinite(agent_position).all(axis=3)
+    age = np.zeros(present.shape, np.int64)
+    age[:, 0] = present[:, 0]
+    for t in range(1, present.shape[1]):
+        age[:, t] = np.where(present[:, t], age[:, t - 1] + 1, 0)
+    return age
+
+
+def _agent_windows(dataset: TrajectoryDataset, history: int, horizon: int):
+    """Windows ``(K, W, H, F)``, targets ``(K, W, N, k, 2)`` (NaN where the agent was not seen at every
+    step up to ``t + j``, or after the episode finished) and ages ``(K, W, N)``, ``W = T - k + 1``."""
+    windows, targets = dataset.horizon_windows(history, horizon)
+    traj = dataset.trajectories
+    age = agent_ages(traj.agent_position)
+    starts = windows.shape[1]
+    # the agent at t is still the same j steps on iff its age grew by j
+    later = np.stack([age[:, j:j + starts] for j in range(1, horizon + 1)], axis=3)  # (K, W, N, k)
+    same = later == age[:, :starts, :, None] + np.arange(1, horizon + 1)
+    same &= (age[:, :starts] > 0)[..., None] & traj.valid()[:, :starts, None, None]
+    targets[~same] = np.nan
+    return windows, targets, age[:, :starts]
+
+
+def agent_residuals(predictor, dataset: TrajectoryDataset) -> AgentResiduals:
+    """Per-agent ``k``-step errors of a :class:`sparc.prediction.PerAgentPredictor` over whole
+    trajectories whose agents come and go (:class:`sparc.conformal.AgentResiduals`): each agent
+    forecast by the model for its history length at every window, its error NaN at horizons at
+    which it was no longer seen."""
+    windows, targets, age = _agent_windows(dataset, predictor.history, predictor.horizon)
+    k, w = windows.shape[:2]
+    predicted = predictor.predict_agents(windows.reshape(k * w, *windows.shape[2:]), age.reshape(k * w, -1))
+    return AgentResiduals(targets - predicted.reshape(targets.shape), age)
+
+
+def agent_samples(dataset: TrajectoryDataset, history: int, horizon: int):
+    """Training samples of a per-agent forecaster: every agent seen for at least ``history``
+    states and for the next ``horizon`` steps, ``(history (S, H, 2), vehicles (S, 1, 4), targets
+    (S, k, 2))``, the vehicle row the system's ``(p, v)`` at the window's last step."""
+    windows, targets, age = _agent_windows(dataset, history, horizon)
+    keep = (age >= history) & np.isfinite(targets).all(axis=(3, 4))  # (K, W, N)
+    episode, window, agent = np.nonzero(keep)
+    chosen = windows[episode, window]  # (S, H, F)
+    tracks = chosen[:, :, 4:].reshape(len(chosen), history, -1, 2)[np.arange(len(chosen)), :, agent]
+    return (tracks.astype(np.float64), chosen[:, -1, None, :4].astype(np.float64),
+            targets[episode, window, agent])

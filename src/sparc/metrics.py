@@ -21,7 +21,7 @@ __all__ = ["EVENTS", "Z95", "ControllerMetrics", "clopper_pearson", "event_cover
 Z95 = 1.959964
 
 #: The coverage events a calibration bounds (:attr:`ControllerMetrics.event`).
-EVENTS = ("episode", "step", "horizon_episode", "horizon_agent", "horizon_pooled")
+EVENTS = ("episode", "step", "horizon_episode", "horizon_agent", "horizon_pooled", "agent")
 
 
 @dataclass
@@ -39,7 +39,9 @@ class EpisodeSummary:
     boxes per agent): ``horizon_steps`` counts the steps before the episode finished whose next
     ``k`` positions were simulated (all but the last ``k - 1`` of a run of ``scenario.steps``),
     ``horizon_covered`` those where every agent lay in its box at each of the ``k`` steps,
-    ``horizon_agent_covered`` the agents that did (summed over those steps).
+    ``horizon_agent_covered`` the agents that did (summed over those steps) and ``horizon_pairs``
+    the ``(step, agent)`` pairs counted (``N`` per step; where agents come and go, those present at
+    the step and the next, each covered when in its boxes at every step it was still seen).
     """
 
     collision_step: np.ndarray
@@ -57,6 +59,7 @@ class EpisodeSummary:
     horizon_steps: np.ndarray
     horizon_covered: np.ndarray
     horizon_agent_covered: np.ndarray
+    horizon_pairs: np.ndarray
 
     @property
     def collided(self) -> np.ndarray:
@@ -74,7 +77,9 @@ class EpisodeTally:
     Each :meth:`step` takes the episodes still live before it, the vehicle's planar velocity over
     the step ``(batch, 2)``, the collision test ``(batch, N)``, the agents' next positions
     ``(batch, N, 2)`` and the controller's action; multi-step regions wait until their ``k``
-    positions are known (a ring of the last ``k`` positions).
+    positions are known (a ring of the last ``k`` positions). Where agents come and go, ``present``
+    and ``present_next: (batch, N)`` mark the slots holding an agent before and after the step: a
+    region counts for the agents present at its step, each box while its agent is still seen.
     """
 
     def __init__(self, batch: int, agents: int, stopped_speed: float):
@@ -85,15 +90,18 @@ class EpisodeTally:
         self.covered, self.regions, self.infeasible, self.faults, self.active = (zeros() for _ in range(5))
         self.speed_sum, self.area_sum, self.live_steps = zeros(float), zeros(float), zeros()
         self.horizon_steps, self.horizon_covered, self.horizon_agent_covered = (zeros() for _ in range(3))
-        self._pending = []  # multi-step regions still waiting for positions: [region, step made, live, rows]
+        self.horizon_pairs = zeros()
+        self._pending = []  # multi-step regions waiting for positions: [region, step made, live, rows, present]
         self._ring = None  # the last k positions, step t in slot t % k: (batch, N, k, 2)
+        self._seen = None  # agents come and go: who was present at each of the last k steps, (batch, N, k)
 
     def open_windows(self) -> bool:
         """Some live step's multi-step region still waits for positions."""
         return any(item[2].any() for item in self._pending)
 
     def step(self, t: int, live: np.ndarray, velocity: np.ndarray, collided: np.ndarray, y_next: np.ndarray,
-             action: "Action", rows: np.ndarray | None = None) -> None:
+             action: "Action", rows: np.ndarray | None = None, *, present: np.ndarray | None = None,
+             present_next: np.ndarray | None = None) -> None:
         """``rows``: the episodes the action's region, filter and horizon region cover (sorted
         indices, every live one among them; None: all)."""
         batch, velocity = len(self.collision_step), np.asarray(velocity, dtype=float)
@@ -109,24 +117,36 @@ class EpisodeTally:
         first = np.flatnonzero(new[sel])  # new collisions, as positions in sel
         at = first if rows is None else rows[first]
         if action.region is not None:
-            inside = np.all(action.region.contains(y_next[sel]), axis=1)
+            inside = action.region.contains(y_next[sel])
+            if present is not None:  # only agents there at both ends of the step count
+                inside |= ~(present[sel] & present_next[sel])
+            inside = np.all(inside, axis=1)
             self.covered[sel] += inside & live_sel
             self.regions[sel] += live_sel
             self.covered_hit[at] = inside[first]
             area = np.broadcast_to(action.region.area(), live_sel.shape + y_next.shape[1:2])
             self.area_sum[sel] += area.sum(axis=1) * live_sel
         if action.horizon_region is not None:
-            self._pending.append([action.horizon_region, t, live_sel, sel])
+            self._pending.append([action.horizon_region, t, live_sel, sel, None if present is None else present[sel]])
             if self._ring is None:
                 self._ring = np.empty(live.shape + action.horizon_region.centre.shape[1:])
+                if present is not None:
+                    self._seen = np.zeros(self._ring.shape[:3], bool)
         if self._ring is not None:  # y_next is the position for box j of the region made at step t - j
             self._ring[:, :, t % self._ring.shape[2]] = y_next
+            if self._seen is not None:
+                self._seen[:, :, t % self._ring.shape[2]] = present_next
         while self._pending and t - self._pending[0][1] + 1 == self._pending[0][0].centre.shape[2]:
-            region, made, was_live, made_sel = self._pending.pop(0)
-            inside_all = region.contains_ring(self._ring[made_sel], made)
+            region, made, was_live, made_sel, there = self._pending.pop(0)
+            if there is None:
+                inside_all = region.contains_ring(self._ring[made_sel], made)
+                counted = np.ones(inside_all.shape, bool)
+            else:
+                inside_all, counted = _seen_boxes(region, self._ring[made_sel], self._seen[made_sel], made, there)
             self.horizon_steps[made_sel] += was_live
             self.horizon_covered[made_sel] += np.all(inside_all, axis=1) & was_live
-            self.horizon_agent_covered[made_sel] += inside_all.sum(axis=1) * was_live
+            self.horizon_agent_covered[made_sel] += (inside_all & counted).sum(axis=1) * was_live
+            self.horizon_pairs[made_sel] += counted.sum(axis=1) * was_live
         if action.filter is not None:
             bad = ~action.filter.feasible
             self.infeasible[sel] += bad & live_sel
@@ -139,7 +159,23 @@ class EpisodeTally:
         return EpisodeSummary(self.collision_step, self.stopped, self.covered_hit, self.infeasible_hit, self.covered,
                               self.regions, self.infeasible, self.faults, self.active, self.speed_sum / live,
                               np.where(self.regions > 0, self.area_sum / np.maximum(self.regions, 1), np.nan),
-                              self.live_steps, self.horizon_steps, self.horizon_covered, self.horizon_agent_covered)
+                              self.live_steps, self.horizon_steps, self.horizon_covered, self.horizon_agent_covered,
+                              self.horizon_pairs)
+
+
+def _seen_boxes(region, ring: np.ndarray, seen: np.ndarray, made: int, there: np.ndarray):
+    """For agents that come and go: ``(covered, counted)``, each ``(batch, N)``, of the ``k`` boxes
+    of the region made at step ``made`` (centre ``(batch, N, k, 2)``) against the positions held in
+    the ``ring`` (box ``j`` in slot ``(made + j) % k``) and who was present there (``seen``). An
+    agent present at ``made`` (``there``) counts if still seen at the next step; it is covered if it
+    lay in every box ``j`` up to the first step it was not seen (it left: a later one in its slot
+    is another agent), an agent not counted vacuously."""
+    k = region.centre.shape[2]
+    order = (made + np.arange(k)) % k
+    points, alive = ring[:, :, order], np.cumprod(seen[:, :, order], axis=2).astype(bool) & there[:, :, None]
+    half = np.broadcast_to(region.half_width, region.centre.shape)
+    inside = np.all((points >= region.centre - half) & (points <= region.centre + half), axis=3)
+    return np.all(inside | ~alive, axis=2), alive[:, :, 0]
 
 
 @kernel
@@ -263,13 +299,14 @@ def event_coverage(summary: EpisodeSummary, event: str, agents: int) -> tuple[fl
     if event in ("episode", "step"):
         has, covered, total = s.region_steps > 0, s.covered_steps, s.region_steps
     elif event == "horizon_pooled":
-        has = s.horizon_steps > 0
+        has = s.horizon_pairs > 0
         if not has.any():
             return None
-        return _ratio_ci(s.horizon_agent_covered[has].astype(float), (s.horizon_steps[has] * agents).astype(float))
-    elif event in ("horizon_episode", "horizon_agent"):
-        has, total = s.horizon_steps > 0, s.horizon_steps
-        covered = s.horizon_covered if event == "horizon_episode" else s.horizon_agent_covered / agents
+        return _ratio_ci(s.horizon_agent_covered[has].astype(float), s.horizon_pairs[has].astype(float))
+    elif event in ("horizon_agent", "agent"):
+        has, covered, total = s.horizon_pairs > 0, s.horizon_agent_covered, s.horizon_pairs
+    elif event == "horizon_episode":
+        has, covered, total = s.horizon_steps > 0, s.horizon_covered, s.horizon_steps
     else:
         raise ConfigError(f"unknown event {event!r}; choose one of {', '.join(map(repr, EVENTS))}")
     n = int(has.sum())
@@ -309,7 +346,7 @@ def summarise(result, reference_rate: float | None = None) -> ControllerMetrics:
         mean_speed=float(s.mean_speed.mean()),
         mean_region_area=float(np.nanmean(s.region_area)) if has_region else None,
         coverage_horizon=float(s.horizon_covered.sum() / windows) if windows else None,
-        coverage_horizon_agent=float(s.horizon_agent_covered.sum() / (windows * agents)) if windows else None,
+        coverage_horizon_agent=float(s.horizon_agent_covered.sum() / s.horizon_pairs.sum()) if windows else None,
         event=event, coverage_event=None if cov_event is None else cov_event[0],
         coverage_event_ci95=None if cov_event is None else cov_event[1],
     )

@@ -53,14 +53,14 @@ from pathlib import Path
 import numpy as np
 
 from sparc._io import describe, differences, digest, jsonable, read_checked, sources_digest, write_checked
-from sparc._validation import check_alpha, check_positive, check_positive_int
+from sparc._validation import check_alpha, check_choice, check_positive, check_positive_int
 from sparc.closed_loop import Certificate, ClosedLoopConfig, RecalibrationResult, certify, recalibrate
-from sparc.conformal import SCORES, ConformalCalibrator, HorizonCalibrator, calibrator_from_dict
+from sparc.conformal import SCORES, AgentCalibrator, ConformalCalibrator, HorizonCalibrator, calibrator_from_dict
 from sparc.control import SPARCController
-from sparc.data import TrajectoryDataset, collect, residuals
+from sparc.data import TrajectoryDataset, agent_samples, collect, residuals
 from sparc.errors import ConfigError, FileFormatError
 from sparc.mlp import MLPPredictor, TrainConfig, train_mlp
-from sparc.prediction import HorizonPredictor, Predictor
+from sparc.prediction import ConstantVelocity, HorizonPredictor, PerAgentPredictor, Predictor
 from sparc.safety import PathFilter, SafetyFilter
 from sparc.scenarios import Scenario
 
@@ -81,11 +81,13 @@ __all__ = [
 
 log = logging.getLogger("sparc")
 
-FITTED_VERSION = 3  # 3: FitConfig.train holds no seed (the trainer takes fit.seed's "train" stage seed)
+FITTED_VERSION = 4  # 4: per-agent predictors (FitConfig.predictor) and the "agent" calibration
 #: the name, in a fit, of the length-weighted ``"horizon_agent"`` calibration (the pooled (step,
 #: agent) event; :class:`sparc.conformal.HorizonCalibrator` ``weighting="length"``)
 POOLED = "horizon_pooled"
 STAGES = ("collect", "split", "train", "evaluate", "calibrate")
+#: :attr:`FitConfig.predictor`'s choices
+PREDICTORS = ("mlp", "coupled", "constant_velocity")
 
 
 def stage_seeds(seed: int) -> dict[str, int]:
@@ -103,6 +105,14 @@ class FitConfig:
     ``history``: joint states per window (``H``); ``horizon``: steps ahead predicted and
     calibrated (``k``; ``k > 1`` adds the multi-step scores of :class:`HorizonCalibrator`);
     ``seed``: the run's one seed, split into every stage's (:func:`stage_seeds`).
+
+    ``predictor``: ``"mlp"``, the paper's joint MLP over a fixed set of ``N`` agents (``train``
+    its recipe); or, per agent, for agents that come and go (:class:`PerAgentPredictor`, the
+    ``"agent"`` calibration per history length, :class:`sparc.conformal.AgentCalibrator`):
+    ``"coupled"``, :class:`sparc.coupled.CoupledPredictor` with its vehicle-free fallback
+    (:func:`sparc.coupled.fit_gated`; ``coupled`` overrides fields of its
+    :class:`sparc.coupled.CoupledConfig`, whose seed is the train stage's), or
+    ``"constant_velocity"`` (no model).
     """
 
     train_trajectories: int = 2_000
@@ -112,6 +122,8 @@ class FitConfig:
     horizon: int = 1
     train: TrainConfig = field(default_factory=lambda: TrainConfig(epochs=20))
     seed: int = 0
+    predictor: str = "mlp"
+    coupled: dict = field(default_factory=dict)
 
     def __post_init__(self):
         for name in ("train_trajectories", "val_trajectories", "cal_trajectories", "history", "horizon"):
@@ -119,6 +131,17 @@ class FitConfig:
         check_positive_int(self.seed, "FitConfig.seed", minimum=0)
         if not isinstance(self.train, TrainConfig):
             raise ConfigError(f"FitConfig.train must be a sparc.mlp.TrainConfig; got {type(self.train).__name__}")
+        check_choice(self.predictor, "FitConfig.predictor", PREDICTORS)
+        if not isinstance(self.coupled, dict) or {"vehicle", "seed"} & set(self.coupled):
+            raise ConfigError(f"FitConfig.coupled must be a dict of sparc.coupled.CoupledConfig fields other than "
+                              f"vehicle and seed (both models are trained, from the run's seed); got {self.coupled!r}")
+        if self.predictor == "coupled" and self.history < 2:
+            raise ConfigError(f"FitConfig.history must be >= 2 for the coupled predictor; got {self.history}")
+
+    @property
+    def per_agent(self) -> bool:
+        """The predictor forecasts each agent alone (agents may come and go)."""
+        return self.predictor != "mlp"
 
     @property
     def sizes(self) -> dict[str, int]:
@@ -128,7 +151,10 @@ class FitConfig:
     @property
     def scores(self) -> tuple[str, ...]:
         """The calibrations made: the paper's and the joint one-step scores, and for ``horizon >
-        1`` the two multi-step scores and the length-weighted ``"horizon_agent"`` (:data:`POOLED`)."""
+        1`` the two multi-step scores and the length-weighted ``"horizon_agent"`` (:data:`POOLED`);
+        for a per-agent predictor, ``"agent"``."""
+        if self.per_agent:
+            return (AgentCalibrator.score,)
         return SCORES + (HorizonCalibrator.SCORES + (POOLED,) if self.horizon > 1 else ())
 
     def to_dict(self) -> dict:
@@ -216,15 +242,15 @@ class FittedSPARC:
         the closed-loop calibrations, and the scenario, config and training they came from."""
         import torch
 
-        base = getattr(self.predictor, "base", self.predictor)
-        meta = {"predictor": base.state(), "horizon": getattr(self.predictor, "horizon", 1), "dt": self.dt,
+        kind, state, weights = _predictor_state(self.predictor)
+        meta = {"kind": kind, "predictor": state, "horizon": getattr(self.predictor, "horizon", 1), "dt": self.dt,
                 "calibrators": {k: c.to_dict() for k, c in self.calibrators.items()},
                 "scenario": self.scenario, "collection": self.collection, "config": self.config.to_dict(),
                 "training": self.training, "timings": self.timings, "sources": self.sources,
                 "closed_loop": [{"key": list(k), "event": r.calibrator.event, "result": r.to_dict()}
                                 for k, r in self.closed_loop.items()]}
         buf = io.BytesIO()
-        torch.save({"meta": json.dumps(jsonable(meta)), "weights": base.network.state_dict()}, buf)
+        torch.save({"meta": json.dumps(jsonable(meta)), "weights": weights}, buf)
         return write_checked(path, "fitted", FITTED_VERSION, buf.getvalue())
 
     @classmethod
@@ -243,7 +269,7 @@ class FittedSPARC:
             weights = blob["weights"]
         except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, TypeError, KeyError) as exc:
             raise FileFormatError(f"{path} has a valid checksum but its content is not a fit: {exc}") from None
-        missing = [k for k in ("predictor", "horizon", "dt", "calibrators", "scenario", "collection", "config",
+        missing = [k for k in ("kind", "predictor", "horizon", "dt", "calibrators", "scenario", "collection", "config",
                                "training", "timings", "closed_loop") if not isinstance(meta, dict) or k not in meta]
         if missing:
             raise FileFormatError(f"{path} is not a complete fit: its metadata lacks {', '.join(missing)}")
@@ -257,10 +283,7 @@ class FittedSPARC:
             warnings.warn(f"{path} was fitted for another scenario; deployed anyway (allow_shift): {diffs}",
                           stacklevel=2)
         try:
-            base = MLPPredictor(**meta["predictor"])
-            base.network.load_state_dict(weights)
-            base.network.eval()
-            predictor = base if meta["horizon"] == 1 else HorizonPredictor(base, meta["horizon"])
+            predictor = _predictor_from(meta["kind"], meta["predictor"], weights, meta["horizon"])
             calibrators = {k: calibrator_from_dict(state) for k, state in meta["calibrators"].items()}
             config = meta["config"]
             train = {**config["train"], "hidden": tuple(config["train"]["hidden"])}
@@ -271,6 +294,34 @@ class FittedSPARC:
             raise FileFormatError(f"{path} holds a malformed fit ({type(exc).__name__}: {exc})") from None
         return cls(predictor, calibrators, meta["scenario"], config, meta["dt"], meta["collection"], meta["training"],
                    meta["timings"], closed, sources=meta.get("sources"), shift=shift)
+
+
+def _predictor_state(predictor) -> tuple[str, dict, dict]:
+    """``(kind, JSON-ready state, weights)`` of a fit's predictor, for :meth:`FittedSPARC.save`."""
+    if getattr(predictor, "per_agent", False):
+        model = predictor.model
+        if isinstance(model, ConstantVelocity):
+            return "constant_velocity", {"horizon": model.horizon, "dt": model.dt}, {}
+        state, weights = model.state()
+        return "coupled", state, weights
+    base = getattr(predictor, "base", predictor)
+    return "mlp", base.state(), base.network.state_dict()
+
+
+def _predictor_from(kind: str, state: dict, weights: dict, horizon: int):
+    """Inverse of :func:`_predictor_state`."""
+    if kind == "constant_velocity":
+        return PerAgentPredictor(ConstantVelocity(state["horizon"], state["dt"]))
+    if kind == "coupled":
+        from sparc.coupled import CoupledPredictor
+
+        return PerAgentPredictor(CoupledPredictor.from_state(state, weights))
+    if kind != "mlp":
+        raise KeyError(f"unknown predictor kind {kind!r}")
+    base = MLPPredictor(**state)
+    base.network.load_state_dict(weights)
+    base.network.eval()
+    return base if horizon == 1 else HorizonPredictor(base, horizon)
 
 
 def _stored_recalibration(item: dict, calibrators: dict) -> RecalibrationResult:
@@ -379,24 +430,53 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
     timings["collect"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    x, y = training_samples(parts["train"], config.history, config.horizon)
-    xv, yv = training_samples(parts["val"], config.history, config.horizon)
-    log.info("training on %d samples for %d epochs", len(x), config.train.epochs)
-    base, training = train_mlp(x, y, config.train, seed=seeds["train"], val_inputs=xv, val_targets=yv,
-                               progress=progress)
-    del x, y, xv, yv  # several GB with many agents and a long horizon
-    predictor = base if config.horizon == 1 else HorizonPredictor(base, config.horizon)
+    if config.per_agent:
+        predictor, training = _train_per_agent(parts, config, dt, seeds["train"])
+    else:
+        if np.isnan(parts["train"].trajectories.agent_position).any():
+            raise ConfigError("the paper's joint MLP (FitConfig.predictor='mlp') forecasts a fixed set of N agents and "
+                              "cannot learn from data in which agents come and go (empty slots); use "
+                              "FitConfig(predictor='coupled') or 'constant_velocity', per agent")
+        x, y = training_samples(parts["train"], config.history, config.horizon)
+        xv, yv = training_samples(parts["val"], config.history, config.horizon)
+        log.info("training on %d samples for %d epochs", len(x), config.train.epochs)
+        base, result = train_mlp(x, y, config.train, seed=seeds["train"], val_inputs=xv, val_targets=yv,
+                                 progress=progress)
+        del x, y, xv, yv  # several GB with many agents and a long horizon
+        predictor, training = base if config.horizon == 1 else HorizonPredictor(base, config.horizon), result.to_dict()
     timings["train"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    calibrators = calibrate(predictor, parts["train"], parts["cal"], horizon=config.horizon, seed=seeds["calibrate"])
+    if config.per_agent:
+        calibrators = {AgentCalibrator.score: AgentCalibrator(predictor.classes, seed=seeds["calibrate"]).fit(
+            residuals(predictor, parts["train"])).conformalize(residuals(predictor, parts["cal"]))}
+    else:
+        calibrators = calibrate(predictor, parts["train"], parts["cal"], horizon=config.horizon,
+                                seed=seeds["calibrate"])
     timings["calibrate"] = time.perf_counter() - start
     fitted = FittedSPARC(predictor, calibrators, data.scenario if scenario is None else scenario.to_dict(), config,
-                         dt, None if collection is None else collection.to_dict(), training.to_dict(), timings)
+                         dt, None if collection is None else collection.to_dict(), training, timings)
     for score, alpha, safety_filter, closed_loop in deploy:
         fitted = fitted.with_closed_loop(recalibrate_closed_loop(fitted, scenario, safety_filter, score, alpha,
                                                                  closed_loop, executor=executor))
     return fitted
+
+
+def _train_per_agent(parts: dict, config: FitConfig, dt: float, seed: int) -> tuple[PerAgentPredictor, dict]:
+    """The per-agent predictor of ``config.predictor`` (:class:`FitConfig`) and its training record:
+    the coupled model and its fallback trained on every agent of the training split seen for
+    ``history`` states and the next ``horizon`` steps, stopped early and gated on the validation
+    split's."""
+    if config.predictor == "constant_velocity":
+        return PerAgentPredictor(ConstantVelocity(config.horizon, dt)), {}
+    from sparc.coupled import CoupledConfig, fit_gated
+
+    train = agent_samples(parts["train"], config.history, config.horizon)
+    val = agent_samples(parts["val"], config.history, config.horizon)
+    log.info("training the coupled predictor on %d agent samples", len(train[2]))
+    coupled = CoupledConfig(**{**config.coupled, "seed": seed % 2 ** 31})
+    model, training = fit_gated(train, val, dt=dt, config=coupled)
+    return PerAgentPredictor(model), training
 
 
 def recalibrate_closed_loop(fitted: FittedSPARC, scenario: Scenario, safety_filter: SafetyFilter | PathFilter,

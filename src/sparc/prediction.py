@@ -14,9 +14,10 @@ import numpy as np
 
 from sparc._compiled import kernel
 from sparc._validation import check_positive_int
-from sparc.errors import ShapeError
+from sparc.errors import ConfigTypeError, ShapeError
 
-__all__ = ["joint_state", "history_windows", "HistoryBuffer", "Predictor", "HorizonPredictor"]
+__all__ = ["joint_state", "history_windows", "HistoryBuffer", "Predictor", "HorizonPredictor", "AgentModelForecast",
+           "ConstantVelocity", "PerAgentPredictor"]
 
 
 def joint_state(vehicle_position: np.ndarray, vehicle_velocity: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -75,6 +76,13 @@ class HistoryBuffer:
             _shift_in(self.window, z)
         return self.window
 
+    def widen(self, agents: int) -> None:
+        """Room for ``agents`` agents (``F = 4 + 2 agents``): new slots hold NaN (no agent yet)."""
+        if self.window is not None and 4 + 2 * agents > self.window.shape[2]:
+            wide = np.full(self.window.shape[:2] + (4 + 2 * agents,), np.nan, np.float32)
+            wide[:, :, :self.window.shape[2]] = self.window
+            self.window = wide
+
 
 @kernel
 def _shift_in(window, z):
@@ -125,3 +133,97 @@ class HorizonPredictor:
         return self.predict_horizon(windows)[:, :, 0]
 
 
+
+
+@runtime_checkable
+class AgentModelForecast(Protocol):
+    """A per-agent forecaster: ``history`` states per agent, ``horizon`` steps, control period
+    ``dt``, and ``predict_horizon(history: (S, H, 2), vehicles: (S, M, 4)) -> (S, k, 2)`` mean
+    velocities (e.g. :class:`sparc.coupled.CoupledPredictor`, :class:`ConstantVelocity`)."""
+
+    history: int
+    horizon: int
+    dt: float
+
+    def predict_horizon(self, history: np.ndarray, vehicles: np.ndarray | None = None) -> np.ndarray:
+        """``(S, H, 2), (S, M, 4) -> (S, k, 2)``."""
+
+
+class ConstantVelocity:
+    """``v_hat_j = (Y_t - Y_{t-1}) / dt`` for ``j = 1..k``, from the last two states: the
+    per-agent forecaster without a model (``history = 2``)."""
+
+    history = 2
+
+    def __init__(self, horizon: int, dt: float):
+        from sparc._validation import check_positive
+
+        self.horizon, self.dt = check_positive_int(horizon, "horizon"), check_positive(dt, "dt")
+
+    def predict_horizon(self, history: np.ndarray, vehicles: np.ndarray | None = None) -> np.ndarray:
+        history = np.asarray(history, dtype=float)
+        if history.ndim != 3 or history.shape[1] < 2 or history.shape[2] != 2:
+            raise ShapeError(f"history must have shape (S, H, 2) with H >= 2; got {history.shape}")
+        v = (history[:, -1] - history[:, -2]) / self.dt
+        return np.repeat(v[:, None], self.horizon, axis=1)
+
+
+class PerAgentPredictor:
+    """Each agent forecast from its own last positions and the system's state: any set of agents.
+
+    ``model`` (:class:`AgentModelForecast`) forecasts an agent seen for ``a >= H = model.history``
+    states from its last ``H`` positions and the system's ``(p, v)`` (one "vehicle" row); one seen
+    for fewer gets the model for short histories: ``a = 1``, standing still (``v_hat = 0``);
+    ``2 <= a < H``, constant velocity from its last two states. Each history length ``a = 1 ..
+    H`` (``H``: every ``a >= H``) has its own calibration
+    (:class:`sparc.conformal.AgentCalibrator`). Windows are the joint ones ``(batch, H, 4 + 2N)``
+    of the runtime, slots of absent agents NaN; ``age: (batch, N)`` the states each slot's agent has
+    been seen for (0: empty slot).
+    """
+
+    per_agent = True
+
+    def __init__(self, model: AgentModelForecast):
+        if not isinstance(model, AgentModelForecast):
+            raise ConfigTypeError(f"model must forecast one agent at a time (history, horizon, dt and "
+                             f"predict_horizon(history, vehicles)); got {type(model).__name__}")
+        self.model = model
+        self.history, self.horizon, self.dt = model.history, model.horizon, model.dt
+        self._still = ConstantVelocity(model.horizon, model.dt)
+
+    @property
+    def classes(self) -> int:
+        """History lengths calibrated apart: ``1 .. H``."""
+        return self.history
+
+    def predict_agents(self, windows: np.ndarray, age: np.ndarray) -> np.ndarray:
+        """``windows: (batch, H, 4 + 2N)``, ``age: (batch, N)`` -> ``(batch, N, k, 2)`` mean velocities
+        (m/s), NaN for empty slots (``age = 0``)."""
+        windows, age = np.asarray(windows), np.asarray(age)
+        batch, history = len(windows), self.history
+        agents = (windows.shape[2] - 4) // 2 if windows.ndim == 3 else -1
+        if windows.ndim != 3 or windows.shape[1] != history or windows.shape[2] != 4 + 2 * agents or (
+                age.shape != (batch, agents)):
+            raise ShapeError(f"windows must be (batch, {history}, 4 + 2N) and age (batch, N); got {windows.shape} and "
+                             f"{age.shape}")
+        out = np.full((batch, agents, self.horizon, 2), np.nan)
+        tracks = windows[:, :, 4:].reshape(batch, history, agents, 2).transpose(0, 2, 1, 3)  # (batch, N, H, 2)
+        full = age >= history
+        if full.any():
+            rows = np.nonzero(full)
+            vehicle = windows[rows[0], -1, None, :4].astype(np.float64)  # (S, 1, 4): the system's p and v
+            out[full] = self.model.predict_horizon(tracks[full].astype(np.float64), vehicle)
+        short = (age >= 2) & ~full
+        if short.any():
+            out[short] = self._still.predict_horizon(tracks[short][:, -2:].astype(np.float64))
+        out[age == 1] = 0.0
+        return out
+
+    def predict_horizon(self, windows: np.ndarray) -> np.ndarray:
+        """A fixed set of agents present from the window's first state on: ``(batch, H, F) -> (batch,
+        N, k, 2)`` with every agent's full history (:meth:`predict_agents` at age ``H``)."""
+        agents = (np.shape(windows)[2] - 4) // 2
+        return self.predict_agents(windows, np.full((len(windows), agents), self.history))
+
+    def predict(self, windows: np.ndarray) -> np.ndarray:
+        return self.predict_horizon(windows)[:, :, 0]

@@ -14,8 +14,18 @@ next positions are known, lets the controller learn from them::
     (array([8.]), True)
     >>> runtime.observe(np.array([[40.0, 10.1]]))
 
+Agents that come and go are given with their ids (any number, zero included; :mod:`sparc.tracks`):
+each keeps its history under its id, a new one is forecast and bounded by its own history length::
+
+    >>> runtime.reset()
+    >>> u, step = runtime.act(np.array([0.0]), np.array([[40.0, 10.0], [45.0, 3.0]]), np.array([8.0]),
+    ...                       ids=["ann", "bob"])
+    >>> step.ids
+    ['ann', 'bob']
+
 The batched simulator (:func:`sparc.simulation.simulate`) drives the same object with every
-argument carrying a leading batch axis (:meth:`Runtime.act_batch`).
+argument carrying a leading batch axis (:meth:`Runtime.act_batch`), agents in slots with a
+presence mask.
 """
 
 from __future__ import annotations
@@ -29,16 +39,18 @@ from sparc.control import Action, Controller, Observation
 from sparc.errors import ConfigError, ConfigTypeError, IncorrectOrderError, ShapeError
 from sparc.prediction import HistoryBuffer, joint_state
 from sparc.systems import ControlAffineSystem
+from sparc.tracks import AgentSlots, advance_ages, check_agents
 
 __all__ = ["Runtime", "StepInfo"]
 
 
 class StepInfo(NamedTuple):
     """One robot's step: the region kept out of (``lower, upper: (N, 2)``, or None), the barrier's
-    margin ``h: (N,)`` (or None), whether the filter changed ``u_ref`` (``active``), found an
-    admissible input (``feasible``; False: the fallback control was applied and the guarantee is
-    void at this step) and saw a non-finite input (``fault``); ``action`` is the controller's whole
-    answer (batch 1)."""
+    margin ``h: (N,)`` (``(N k,)`` for ``k`` boxes per agent; or None), whether the filter changed
+    ``u_ref`` (``active``), found an admissible input (``feasible``; False: the fallback control was
+    applied and the guarantee is void at this step) and saw a non-finite input (``fault``);
+    ``action`` is the controller's whole answer (batch 1, agents in slots). With ``ids``, the
+    rows are the agents given, in their order."""
 
     lower: np.ndarray | None
     upper: np.ndarray | None
@@ -47,6 +59,7 @@ class StepInfo(NamedTuple):
     feasible: bool
     fault: bool
     action: Action
+    ids: list | None = None
 
 
 class Runtime:
@@ -68,6 +81,8 @@ class Runtime:
         self._pending: tuple[Observation, Action, np.ndarray | None] | None = None
         self._u_prev: np.ndarray | None = None
         self._agents: int | None = None
+        self._age: np.ndarray | None = None
+        self._slots: AgentSlots | None = None  # set by the first act with ids
         self.t = 0
 
     @classmethod
@@ -88,14 +103,19 @@ class Runtime:
         self._buffer = HistoryBuffer(max(1, self.controller.history))
         self._pending = None
         self._u_prev = None if u_prev is None else self.system.check_input(np.reshape(u_prev, (batch, -1)), "u_prev")
+        self._age, self._slots, self._agents = None, None, None
         self.t = 0
 
-    def act_batch(self, x: np.ndarray, y: np.ndarray, u_ref: np.ndarray, *, rows: np.ndarray | None = None) -> Action:
+    def act_batch(self, x: np.ndarray, y: np.ndarray, u_ref: np.ndarray, *, rows: np.ndarray | None = None,
+                  present: np.ndarray | None = None) -> Action:
         """Controls for ``x: (batch, n)``, agents ``y: (batch, N, 2)``, references ``u_ref: (batch, m)``.
 
-        ``rows`` (sorted episode indices, for a controller with ``rows_independent``): the
-        controller acts for those episodes only and the others keep ``u_ref``; the action's ``u``
-        is then ``(batch, m)`` and its region, filter and horizon region cover ``rows``.
+        ``present: (batch, N)`` bool (default: every slot, every step): the slots holding an agent
+        at this step; an empty slot's ``y`` is not read (NaN from here on), and a slot empty at the
+        step before holds a new agent. ``rows`` (sorted episode indices, for a controller with
+        ``rows_independent``): the controller acts for those episodes only and the others keep
+        ``u_ref``; the action's ``u`` is then ``(batch, m)`` and its region, filter and horizon
+        region cover ``rows``.
         """
         if self._buffer is None:
             raise IncorrectOrderError("Incorrect method order: call reset before act.")
@@ -106,15 +126,25 @@ class Runtime:
             self._agents = y.shape[1] if y.ndim == 3 else None
         elif y.shape[1:] != (self._agents, 2) or len(y) != len(x):
             raise ShapeError(f"y must have shape (batch, N, 2) = ({len(x)}, {self._agents}, 2): the {self._agents} "
-                             f"agents of this episode's first step, in the same order; got {y.shape}")
+                             f"agents of this episode's first step, in the same order; got {y.shape} (for agents that "
+                             "come and go, give act their ids, or act_batch a presence mask over fixed slots)")
+        if present is not None:
+            present = np.asarray(present)
+            if present.shape != y.shape[:2] or present.dtype != bool:
+                raise ShapeError(f"present must be a bool array (batch, N) = {y.shape[:2]}, one flag per agent slot; "
+                                 f"got {present.dtype} {present.shape}")
+            y = np.where(present[..., None], y, np.nan)
+        self._age = advance_ages(self._age, np.ones(y.shape[:2], bool) if present is None else present)
         u_prev = u_ref if self._u_prev is None else self._u_prev
         window = self._buffer.push(joint_state(self.system.position(x), self.system.velocity(x, u_prev), y))
+        age = self._age
         if rows is None:
-            obs = Observation(self.t, x, y, window, u_ref)
+            obs = Observation(self.t, x, y, window, u_ref, present, age)
             action = self.controller.act(obs)
             u = action.u
         else:
-            obs = Observation(self.t, x[rows], y[rows], window[rows], u_ref[rows])
+            obs = Observation(self.t, x[rows], y[rows], window[rows], u_ref[rows],
+                              None if present is None else present[rows], age[rows])
             action = self.controller.act(obs)
             u = u_ref.astype(np.result_type(u_ref, action.u))
             u[rows] = action.u
@@ -145,26 +175,74 @@ class Runtime:
         self.controller.observe(obs, action, y_next if rows is None else y_next[rows])
         self._pending = None
 
-    def act(self, x, y, u_ref) -> tuple[np.ndarray, StepInfo]:
-        """One robot: ``x: (n,)``, ``y: (N, 2)``, ``u_ref: (m,)`` -> ``u: (m,)`` and :class:`StepInfo`."""
+    def act(self, x, y, u_ref, *, ids=None) -> tuple[np.ndarray, StepInfo]:
+        """One robot: ``x: (n,)``, ``y: (N, 2)``, ``u_ref: (m,)`` -> ``u: (m,)`` and :class:`StepInfo`.
+
+        ``ids`` (one per row of ``y``, hashable; from the first step of an episode on): the agents
+        present now, any number; each keeps its history by id, in any order, and one not given has
+        left (:class:`sparc.tracks.AgentSlots`). Duplicate ids and non-finite positions are refused
+        naming the agents. Without ``ids`` the agents are the same ``N``, in the same order, every step.
+        """
         x = self.system.check_state(np.asarray(x, float)[None], "x")
         u_ref = self.system.check_input(np.asarray(u_ref, float)[None], "u_ref")
-        y = np.asarray(y, float)
-        if y.ndim != 2 or y.shape[1] != 2:
-            raise ShapeError(f"y must have shape (N, 2) (one robot's agents); got {y.shape}")
-        action = self.act_batch(x, y[None], u_ref)
+        if self._buffer is not None and self.t > 0 and (ids is None) != (self._slots is None):
+            raise ConfigError("give ids at every step of an episode or at none; this episode's first step had "
+                              f"{'none' if self._slots is None else 'ids'}")
+        if ids is None:
+            y = np.asarray(y, float)
+            if y.ndim != 2 or y.shape[1] != 2:
+                raise ShapeError(f"y must have shape (N, 2) (one robot's agents); got {y.shape}")
+            action = self.act_batch(x, y[None], u_ref)
+            return action.u[0].copy(), self._step_info(action, slice(None), None)
+        ids, positions = check_agents(ids, y)
+        if self._slots is None:
+            self._slots = AgentSlots()
+        slots = self._slots.assign(ids)
+        width = self._slots.capacity
+        if self.t > 0 and width > self._agents:  # room for more agents than ever before
+            self._buffer.widen(width)
+            self._age = np.pad(self._age, ((0, 0), (0, width - self._agents)))
+            self._agents = width
+        y_slots = np.full((1, width if self.t == 0 else self._agents, 2), np.nan)
+        present = np.zeros(y_slots.shape[:2], bool)
+        y_slots[0, slots], present[0, slots] = positions, True
+        action = self.act_batch(x, y_slots, u_ref, present=present)
+        return action.u[0].copy(), self._step_info(action, slots, ids)
+
+    @staticmethod
+    def _step_info(action: Action, slots, ids) -> StepInfo:
         region, result = action.region, action.filter
-        return action.u[0].copy(), StepInfo(
-            lower=None if region is None else region.lower[0],
-            upper=None if region is None else region.upper[0],
-            margin=None if result is None else result.h[0],
+        margin = None
+        if result is not None:
+            margin = result.h[0]
+            if ids is not None:  # k boxes per slot
+                k = 1 if action.horizon_region is None else action.horizon_region.centre.shape[2]
+                margin = margin.reshape(-1, k)[slots].ravel()
+        return StepInfo(
+            lower=None if region is None else region.lower[0][slots],
+            upper=None if region is None else region.upper[0][slots],
+            margin=margin,
             active=bool(result is not None and result.active[0]),
             feasible=bool(result is None or result.feasible[0]),
             fault=bool(result is not None and result.fault[0]),
-            action=action)
+            action=action, ids=ids)
 
-    def observe(self, y_next) -> None:
-        """One robot: the agents' positions ``y_next: (N, 2)`` after the last :meth:`act`, finite."""
+    def observe(self, y_next, *, ids=None) -> None:
+        """One robot: the agents' positions ``y_next: (N, 2)`` after the last :meth:`act`, finite;
+        with ``ids`` (the episode's acts had ids), those of any agents seen now: an agent of the last
+        act not among them has left (NaN to the controller), one new since is seen at the next act."""
+        if ids is not None or self._slots is not None:
+            if self._pending is None:
+                raise IncorrectOrderError("Incorrect method order: call act before observe.")
+            if ids is None:
+                raise ConfigError("this episode's acts had ids; give observe the ids of the positions too")
+            ids, positions = check_agents(ids, y_next)
+            slot_of = self._slots.slot_of
+            y_slots = np.full((1, self._agents, 2), np.nan)
+            seen = [i for i, agent in enumerate(ids) if agent in slot_of]
+            y_slots[0, [slot_of[ids[i]] for i in seen]] = positions[seen]
+            self.observe_batch(y_slots)
+            return
         y_next = np.asarray(y_next, float)
         if self._pending is not None and y_next.shape != self._pending[0].y.shape[1:]:
             raise ShapeError(f"y_next must have shape (N, 2) = {self._pending[0].y.shape[1:]}, the last act's agents; "

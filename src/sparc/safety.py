@@ -356,6 +356,9 @@ def solve_cbf_qp(u_ref: np.ndarray, A: np.ndarray, b: np.ndarray, u_min: np.ndar
     if u_ref.shape != (batch, m) or b.shape != (batch, k):
         raise ShapeError(f"u_ref must be (batch, m) = ({batch}, {m}) and b (batch, K) = ({batch}, {k}); "
                          f"got {u_ref.shape} and {b.shape}")
+    if k == 0:  # no agent: nothing to keep out of
+        return QPSolution(u=np.clip(u_ref, u_min, u_max), feasible=np.ones(batch, bool), active=np.zeros(batch, bool),
+                          multiplier=np.zeros((batch, 0)))
     if k == 1 and m > 1:
         return verified(_single_constraint(u_ref, A[:, 0], b[:, 0], u_min, u_max), u_ref, A, b, u_min, u_max)
     if m == 1:  # compiled, row by row
@@ -436,6 +439,18 @@ def _fallback(system: ControlAffineSystem, x: np.ndarray) -> np.ndarray:
         raise ShapeError(f"{type(system).__name__}.fallback_control must give (batch, m) = ({len(x)}, "
                          f"{system.input_dim}); got {fallback.shape}")
     return fallback
+
+
+def _presence(present, region: BoxRegion) -> np.ndarray:
+    """``present: (batch, K)`` bool for the region's ``K`` boxes (all True where None)."""
+    shape = region.centre.shape[:2]
+    if present is None:
+        return np.ones(shape, bool)
+    present = np.asarray(present)
+    if present.shape != shape or present.dtype != bool:
+        raise ShapeError(f"present must be a bool array (batch, K) = {shape}, one flag per box of the region; got "
+                         f"{present.dtype} {present.shape}")
+    return present
 
 
 def _filter_inputs(system: ControlAffineSystem, x, u_ref, region: BoxRegion) -> tuple[np.ndarray, np.ndarray]:
@@ -545,21 +560,30 @@ class SafetyFilter:
               + self.gamma * self.gamma2 * h)
         return h, np.einsum("bkp,bpm->bkm", n, a1), b
 
-    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time=None) -> FilterResult:
+    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time=None,
+                 present=None) -> FilterResult:
         """Filter ``u_ref: (batch, m)`` at states ``x: (batch, n)`` against ``region`` (N boxes).
 
-        ``lead_time`` (when each box holds its agent) is not used: the barrier treats every box
-        as an obstacle now."""
+        ``present: (batch, N)`` (default all): the boxes whose agents are there; an absent one's
+        constraint is ``0 u >= 0`` (met by every input) and its ``h`` inf. ``lead_time`` (when each
+        box holds its agent) is not used: the barrier treats every box as an obstacle now."""
         x, u_ref = _filter_inputs(self.system, x, u_ref, region)
+        present = None if present is None else _presence(present, region)
         lo, hi = self.system.u_min, self.system.u_max
         with np.errstate(invalid="ignore"):
             h, A, b = self.constraints(x, region)
+        if present is not None:
+            if h.shape != present.shape:
+                raise ShapeError(f"present must be (batch, K) = {h.shape}, one flag per constraint of the barrier; "
+                                 f"got {present.shape}")
+            absent = ~present
+            A[absent], b[absent], h = 0.0, 0.0, np.where(present, h, np.inf)
         # the sound rows are solved; a faulty one (a NaN or an infinity in its A, b or u_ref; x enters
         # through b) is solved as A = 0, b = 0, u_ref = 0 and gets the fallback
         fault, u_sound = np.empty(len(x), bool), np.empty_like(u_ref)
         _sound_rows(A, b, u_ref, fault, u_sound)
         agents = h.shape[1]
-        if self.backend == "exact" or (self.backend == "auto" and (agents == 1 or self.system.input_dim == 1)):
+        if self.backend == "exact" or (self.backend == "auto" and (agents <= 1 or self.system.input_dim == 1)):
             sol = solve_cbf_qp(u_sound, A, b, lo, hi)
         else:
             sol = solve_qp_daqp(u_sound, A, b, lo, hi)
@@ -819,7 +843,8 @@ def _checked(u, feasible, h, centre, d_safe, fallback):
     if not clear:  # h >= 0 passes whatever the scale: it is needed only here
         top = 0.0
         for j in range(h.size):
-            top = max(top, abs(centre[j, 0]), abs(centre[j, 1]))
+            if h[j] < np.inf:  # a box of an absent agent (h inf) has no centre
+                top = max(top, abs(centre[j, 0]), abs(centre[j, 1]))
         clear = True
         for j in range(h.size):
             clear = clear and h[j] >= -FEASIBILITY_TOLERANCE * (1.0 + d_safe + top)
@@ -829,15 +854,16 @@ def _checked(u, feasible, h, centre, d_safe, fallback):
 
 
 @kernel
-def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fallback, bisections, fault, u, feasible,
-                 h_out):
+def _path_filter(p, v0, v1, tau, centre, half, present, d_safe, u_ref, lower, upper, fallback, bisections, fault, u,
+                 feasible, h_out):
     """The path filter on every row, into ``u, feasible: (batch,)`` and the clearance
     ``h_out: (batch, K)``, the distance from the point met to each box minus ``d_safe`` (see
     :class:`PathFilter`), each answer checked (:func:`_checked`).
 
     ``p, v0, v1: (batch, 2)``: position and velocity ``v0 + u v1``; ``tau: (K,)``; ``centre,
-    half: (batch, K, 2)``; ``fault: (batch,)`` on entry where the state or ``u_ref`` is not finite
-    or a half-width is NaN, on exit also where a centre is not finite. Box ``k`` is met at ``q_k + u
+    half: (batch, K, 2)``; ``present: (batch, K)``: boxes of absent agents are skipped (``h_out``
+    inf); ``fault: (batch,)`` on entry where the state or ``u_ref`` is not finite or a present box's
+    half-width is NaN, on exit also where a present box's centre is not finite. Box ``k`` is met at ``q_k + u
     w_k``, ``q_k = p + tau_k v0``, ``w_k = tau_k v1``. Rows where no input keeps ``d_safe`` get
     the input of the largest margin found by bisection and ``feasible`` False; ``fallback`` where
     even margin 0 admits none and on ``fault`` rows (``h_out`` NaN there). Only the boxes
@@ -850,6 +876,8 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
     for b in range(batch):
         n, bad = 0, fault[b]
         for j in range(k):
+            if not present[b, j]:
+                continue
             bad = bad or not (math.isfinite(centre[b, j, 0]) and math.isfinite(centre[b, j, 1]))
             rx, ry = p[b, 0] + tau[j] * v0[b, 0] - centre[b, j, 0], p[b, 1] + tau[j] * v0[b, 1] - centre[b, j, 1]
             wx, wy, hx, hy = tau[j] * v1[b, 0], tau[j] * v1[b, 1], half[b, j, 0], half[b, j, 1]
@@ -878,6 +906,9 @@ def _path_filter(p, v0, v1, tau, centre, half, d_safe, u_ref, lower, upper, fall
                 else:
                     above = mid
         for j in range(k):  # dist(q + u w, [centre - half, centre + half]), as BoxRegion.distance
+            if not present[b, j]:
+                h_out[b, j] = np.inf
+                continue
             dx = _beyond(p[b, 0] + tau[j] * v0[b, 0] + ub * (tau[j] * v1[b, 0]), centre[b, j, 0], half[b, j, 0])
             dy = _beyond(p[b, 1] + tau[j] * v0[b, 1] + ub * (tau[j] * v1[b, 1]), centre[b, j, 1], half[b, j, 1])
             h_out[b, j] = norm2d(dx, dy) - d_safe
@@ -925,11 +956,13 @@ class PathFilter:
         _check_speed_input(self.system)
         check_positive_int(self.bisections, "bisections", minimum=0)
 
-    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time) -> FilterResult:
+    def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time, present=None) -> FilterResult:
         """Filter ``u_ref: (batch, 1)`` at ``x: (batch, n)`` against ``region`` (K boxes) holding
-        their agents ``lead_time: (K,)`` seconds ahead. ``h: (batch, K)``: the path's clearance
-        minus ``d_safe`` (NaN where an input is not finite)."""
+        their agents ``lead_time: (K,)`` seconds ahead; ``present: (batch, K)`` (default all) the
+        boxes whose agents are there (the others are not constraints). ``h: (batch, K)``: the
+        path's clearance minus ``d_safe`` (NaN where an input is not finite, inf for an absent box)."""
         x, u_ref = _filter_inputs(self.system, x, u_ref, region)
+        present = _presence(present, region)
         lead_time = np.asarray(lead_time, dtype=float)
         centre = region.centre
         if lead_time.shape != (centre.shape[1],) or not np.all(lead_time > 0):
@@ -940,7 +973,7 @@ class PathFilter:
         # an infinite half-width is a region (the whole line or plane), not a fault; a NaN one is
         nan_half = np.isnan(region.half_width)
         if nan_half.any():
-            fault |= np.broadcast_to(nan_half, centre.shape).any(axis=(1, 2))
+            fault |= (np.broadcast_to(nan_half, centre.shape).any(axis=2) & present).any(axis=1)
         sound = np.where(fault[:, None], 0.0, x)
         position = np.asarray(self.system.position(sound), dtype=float)
         v0, v_one = (np.asarray(self.system.velocity(sound, np.full((len(x), 1), u)), dtype=float) for u in (0.0, 1.0))
@@ -951,7 +984,7 @@ class PathFilter:
         fallback = _fallback(self.system, x)[:, 0]
         u, h, feasible = np.empty(len(x)), np.empty(centre.shape[:2]), np.empty(len(x), bool)
         ur = np.where(fault, 0.0, u_ref[:, 0])
-        _path_filter(position, v0, v1, lead_time, centre, half, float(self.d_safe), ur, lower, upper, fallback,
-                     self.bisections, fault, u, feasible, h)
+        _path_filter(position, v0, v1, lead_time, centre, half, present, float(self.d_safe), ur, lower, upper,
+                     fallback, self.bisections, fault, u, feasible, h)
         return FilterResult(u=u[:, None], h=h, active=~feasible | _changed(u, ur, lower, upper), feasible=feasible,
                             fault=fault)

@@ -43,6 +43,9 @@ class Scenario(ABC):
     steps: int
     d_safe: float
     stopped_speed: float = 0.05  # m/s: below this the vehicle counts as stopped
+    #: True where agents come and go (:meth:`turnover`): ``num_agents`` is then the number of slots,
+    #: an empty slot's position NaN, and the simulator gives the controller a presence mask
+    open_world = False
 
     def __new__(cls, *args, **kwargs):
         if not is_dataclass(cls):
@@ -80,6 +83,15 @@ class Scenario(ABC):
         (vehicle positions ``p0 -> p1: (batch, 2)``, agents ``y0 -> y1: (batch, N, 2)``) come closer
         than ``d_safe`` at any instant of the step (:func:`segment_distance`)."""
         return segment_distance(p0, p1, y0, y1) < self.d_safe
+
+    def turnover(self, t: int, y_prev: np.ndarray, y: np.ndarray, state, rng: np.random.Generator):
+        """Agents leaving and arriving at the end of step ``t`` (an :attr:`open_world` scenario):
+        ``(y, state)`` from the positions ``y: (batch, N, 2)`` the agents moved to (NaN in empty
+        slots) and the agent model's state, with those who left set to NaN and arrivals placed
+        only in slots empty in ``y_prev`` (the positions before the step), so that a slot present
+        at two consecutive steps holds one agent. Draws the same amount of randomness whatever
+        happens (common random numbers). None leave or arrive, by default."""
+        return y, state
 
     def finished(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Episodes that are over, ``(batch,)`` bool; later steps count nothing. Never, by default."""

@@ -34,6 +34,7 @@ class Trajectories:
 
     ``vehicle_position, vehicle_velocity: (K, T+1, 2)``; ``agent_position: (K, T+1, N, 2)``;
     ``control: (K, T, m)``; ``region_lower, region_upper: (K, T, N, 2)`` (NaN without a region);
+    an agent slot empty at a step (agents that come and go) holds NaN there;
     ``length: (K,)`` the steps before the episode finished (later steps are kept but count nothing).
     The velocity at step ``t`` is the one the vehicle had when the agents reacted at ``t``.
     """
@@ -124,22 +125,30 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     runtime = Runtime(system, controller)
     runtime.reset(batch, u_prev=u_prev)
     tally = EpisodeTally(batch, y.shape[1], scenario.stopped_speed)
+    present = np.isfinite(y).all(axis=2) if scenario.open_world else None
     rec = _Recorder(record, scenario.steps, y.shape[1], system.input_dim) if record else None
     p, v = system.position(x), system.velocity(x, u_prev)
     first_dead = np.where(scenario.finished(x, y), 0, scenario.steps)  # the first step each episode is not live
     rows, window = None, 1
     for t in range(scenario.steps):
-        action = runtime.act_batch(x, y, scenario.reference_control(t, x, reference), rows=rows)
+        action = runtime.act_batch(x, y, scenario.reference_control(t, x, reference), rows=rows, present=present)
         v_now = system.velocity(x, action.u)
         agent_velocity, agent_state = agent.step(p, v_now if agent.sees_control else v, y, agent_state, noise_rng)
         y_next = y + dt * agent_velocity
+        present_next = None
+        if present is not None:  # leaving (NaN) and arriving (in slots empty before the step)
+            y_next, agent_state = scenario.turnover(t, y, y_next, agent_state, noise_rng)
+            present_next = np.isfinite(y_next).all(axis=2)
         runtime.observe_batch(y_next)
         x_next = system.step(x, action.u, dt)
         p_next = system.position(x_next)
-        tally.step(t, t < first_dead, v_now, scenario.collided(p, p_next, y, y_next), y_next, action, rows)
+        with np.errstate(invalid="ignore"):  # empty slots (NaN) never collide
+            collided = scenario.collided(p, p_next, y, y_next)
+        tally.step(t, t < first_dead, v_now, collided, y_next, action, rows, present=present,
+                   present_next=present_next)
         if rec is not None:
             rec.step(t, p, v, y, action)
-        x, y = x_next, y_next
+        x, y, present = x_next, y_next, present_next
         p, v = p_next, system.velocity(x, action.u)
         first_dead[scenario.finished(x, y) & (first_dead > t + 1)] = t + 1
         if controller.rows_independent:
@@ -208,7 +217,7 @@ def _shard_task(scenario, controller, seq, size, keep):
     return _run_shard(scenario, controller, seq, size, keep)
 
 
-SHARD_VERSION = 4
+SHARD_VERSION = 5  # 5: EpisodeSummary.horizon_pairs
 
 
 class ShardStore:

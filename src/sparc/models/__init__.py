@@ -12,7 +12,8 @@ _EXPORTS = {
     "BrakeReactivePedestrian": "pedestrians",
     "SocialForceConfig": "social_force", "SocialForcePedestrian": "social_force",
     "ReleasedSocialForceConfig": "social_force", "ReleasedSocialForcePedestrian": "social_force",
-    "CrosswalkScenario": "scenarios", "CrosswalkScenario2D": "scenarios", "AuthorsScenario": "scenarios",
+    "CrosswalkScenario": "scenarios", "CrosswalkScenario2D": "scenarios", "CrowdScenario": "scenarios",
+    "AuthorsScenario": "scenarios",
     "CrosswalkEnv": "envs",
 }
 

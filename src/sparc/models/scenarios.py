@@ -1,4 +1,5 @@
-"""The paper's crosswalk (1-D and 2-D vehicles) and the SPARC authors' benchmark scenario."""
+"""The paper's crosswalk (1-D and 2-D vehicles), a crowd that comes and goes at it, and the SPARC authors'
+benchmark scenario."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from sparc.models.pedestrians import CoupledGaussianPedestrian, PedestrianConfig
 from sparc.models.vehicles import DoubleIntegrator2D, RoadVehicle1D
 from sparc.scenarios import InitialState, Scenario
 
-__all__ = ['CrosswalkScenario', 'CrosswalkScenario2D', 'AuthorsScenario']
+__all__ = ['CrosswalkScenario', 'CrosswalkScenario2D', 'CrowdScenario', 'AuthorsScenario']
 
 
 def _check_agent_model(model, scenario: str) -> None:
@@ -132,6 +133,61 @@ class CrosswalkScenario2D(CrosswalkScenario):
                       -self.k_lane * (x[:, 1] - self.lane_y) - self.k_damp * x[:, 3]], axis=1)
         system = self.system
         return np.clip(u, system.u_min, system.u_max)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CrowdScenario(CrosswalkScenario):
+    """The crosswalk with pedestrians who arrive and leave: agents that come and go.
+
+    ``pedestrians`` is the number of slots (the most present at once). Each slot that is empty
+    receives a pedestrian as a Poisson process of rate ``arrival_rate / pedestrians`` (1/s): with
+    probability ``1 - exp(-rate dt)`` per step, at ``x`` uniform across the crosswalk and ``y``
+    uniform in ``arrival_y`` (the near kerb); a pedestrian leaves once past ``exit_y`` (the far
+    side of the lane). At the start each slot holds a pedestrian with probability ``occupied``, ``x``
+    uniform across the crosswalk and ``y`` uniform between the kerb and ``exit_y`` (a crossing under
+    way; ``start_y`` is not used). The pedestrians are the crosswalk's
+    (:class:`CoupledGaussianPedestrian`, memoryless) with calmer noise than the paper's one
+    pedestrian, ``sigma = (0.3, 0.6)`` m/s (the paper's 2 m/s across the road would fill the lane
+    with boxes at eight people); an empty slot is NaN and the controller is given who is present
+    (:attr:`sparc.scenarios.Scenario.open_world`). With the defaults, reference-only control
+    collides in about a quarter of the episodes.
+    """
+
+    open_world = True
+    pedestrians: int = 8
+    arrival_rate: float = 0.5
+    arrival_y: tuple[float, float] = (0.0, 2.0)
+    exit_y: float = 17.0
+    occupied: float = 0.3
+    pedestrian: PedestrianConfig = field(default_factory=lambda: PedestrianConfig(sigma=(0.3, 0.6)))
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_positive(self.arrival_rate, "CrowdScenario.arrival_rate", allow_zero=True)
+        lo, hi = self.arrival_y
+        if not 0 <= lo <= hi < self.exit_y <= self.road_width:
+            raise ConfigError(f"CrowdScenario needs 0 <= arrival_y[0] <= arrival_y[1] < exit_y <= road_width = "
+                              f"{self.road_width}; got arrival_y {self.arrival_y!r} and exit_y {self.exit_y!r}")
+        if not 0 <= self.occupied <= 1:
+            raise ConfigError(f"CrowdScenario.occupied must be a probability in [0, 1]; got {self.occupied!r}")
+
+    def sample_initial(self, batch, rng):
+        start = super().sample_initial(batch, rng)
+        walked = rng.uniform(self.arrival_y[0], self.exit_y, start.y.shape[:2])  # a crossing under way
+        empty = rng.random(start.y.shape[:2]) >= self.occupied
+        y = np.stack([start.y[..., 0], walked], axis=-1)
+        return start._replace(y=np.where(empty[..., None], np.nan, y))
+
+    def turnover(self, t, y_prev, y, state, rng):
+        batch, slots = y.shape[:2]
+        draw, half = rng.random((batch, slots)), 0.5 * self.crosswalk_width
+        place = np.stack([rng.uniform(self.crosswalk_centre - half, self.crosswalk_centre + half, (batch, slots)),
+                          rng.uniform(*self.arrival_y, (batch, slots))], axis=-1)
+        with np.errstate(invalid="ignore"):
+            gone = y[..., 1] >= self.exit_y
+        arrive = np.isnan(y_prev).any(axis=2) & (draw < -np.expm1(-self.arrival_rate / slots * self.dt))
+        y = np.where(gone[..., None], np.nan, y)
+        return np.where(arrive[..., None], place, y), state
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,0 +1,99 @@
+"""A crowd that comes and goes at the crosswalk: SPARC's per-agent regions in closed loop.
+
+    python benchmarks/crowd.py [--episodes N] [--quick] [--out FILE]
+
+:class:`sparc.models.CrowdScenario` (8 slots, Poisson arrivals at 0.5/s, pedestrians leaving past the
+lane) is fitted with the per-agent coupled forecaster (``FitConfig(predictor="coupled")``) and with
+constant velocity, calibrated per history length (:class:`sparc.conformal.AgentCalibrator`, event
+``"agent"``), and driven on the same seeds by: the reference (constant speed, no filter), SPARC with
+the path filter on the open-loop radii, SPARC on the closed-loop radii
+(:func:`sparc.pipeline.recalibrate_closed_loop`, certified on fresh rollouts), and SPARC with constant
+velocity in place of the coupled model. Printed per controller: collision rate with its exact 95 %
+interval, coverage of the calibrated event with its 95 % interval (per episode, every (step, agent)
+pair of an agent present at the step whose next positions were seen), the nominal level, infeasible
+steps and mean speed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from sparc.closed_loop import ClosedLoopConfig
+from sparc.control import ReferenceController
+from sparc.metrics import summarise
+from sparc.models import CrowdScenario
+from sparc.pipeline import FitConfig, fit, recalibrate_closed_loop
+from sparc.safety import PathFilter
+from sparc.simulation import simulate
+
+ALPHA = 0.1
+HORIZON = 10
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=10_000, help="evaluation episodes per controller")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes: checks the script, says nothing")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=None, help="write the figures as JSON here")
+    args = parser.parse_args(argv)
+    quick = args.quick
+    scenario = CrowdScenario()
+    sizes = dict(train_trajectories=40, val_trajectories=10, cal_trajectories=100) if quick else dict(
+        train_trajectories=400, val_trajectories=100, cal_trajectories=1_000)
+    closed = ClosedLoopConfig(trajectories=100 if quick else 1_000, certify_trajectories=100 if quick else 2_000)
+    episodes = 200 if quick else args.episodes
+    path = PathFilter(system=scenario.system, d_safe=scenario.d_safe)
+    start = time.perf_counter()
+    fits = {name: fit(scenario, FitConfig(**sizes, horizon=HORIZON, predictor=name, seed=args.seed,
+                                          coupled={"max_epochs": 2 if quick else 30, "batch_size": 1024}))
+            for name in ("coupled", "constant_velocity")}
+    fit_seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    recal = recalibrate_closed_loop(fits["coupled"], scenario, path, "agent", ALPHA, closed)
+    recal_seconds = time.perf_counter() - start
+    controllers = {"reference": ReferenceController(),
+                   "sparc_path coupled, open loop": fits["coupled"].controller("agent", ALPHA, path, open_loop=True),
+                   "sparc_path constant velocity, open loop": fits["constant_velocity"].controller("agent", ALPHA,
+                                                                                                    path)}
+    if recal.radius is not None:
+        controllers["sparc_path coupled, closed loop"] = fits["coupled"].with_closed_loop(recal).controller(
+            "agent", ALPHA, path)
+    rows = {}
+    for name, controller in controllers.items():
+        m = summarise(simulate(scenario, controller, episodes=episodes, seed=args.seed + 1000))
+        rows[name] = {"collision_rate": m.collision_rate, "collision_ci95": list(m.collision_ci95),
+                      "coverage": m.coverage_event, "coverage_ci95": None if m.coverage_event_ci95 is None
+                      else list(m.coverage_event_ci95), "nominal": None if m.alpha is None else 1 - m.alpha,
+                      "infeasible_steps": m.infeasible_steps, "mean_speed": m.mean_speed,
+                      "mean_region_area_m2": m.mean_region_area, "episodes": m.episodes}
+    print(f"CrowdScenario: {scenario.pedestrians} slots, arrivals {scenario.arrival_rate}/s, {scenario.steps} steps; "
+          f"alpha {ALPHA}, k = {HORIZON}; fits {fit_seconds:.0f} s, closed-loop calibration {recal_seconds:.0f} s "
+          f"({recal.iterations} iterations, converged {recal.converged}); {episodes} episodes per controller")
+    radius = fits["coupled"].calibrators["agent"].radius(ALPHA)
+    print(f"coupled open-loop radius (m/s) at j = 1 per history length: {radius[:, 0].round(3).tolist()}")
+    if recal.radius is not None:
+        print(f"closed-loop radius at j = 1: {recal.radius[:, 0].round(3).tolist()}")
+    if recal.certificate is not None:
+        c = recal.certificate
+        print(f"certificate ({c.event}, {c.episodes} fresh episodes): {100 * c.level:.2f} % [{100 * c.interval[0]:.2f}, "
+              f"{100 * c.interval[1]:.2f}], holds {c.holds}")
+    print(f"{'controller':42s} {'collisions %':>22s} {'coverage %':>22s} {'infeasible':>10s} {'speed':>6s}")
+    for name, r in rows.items():
+        lo, hi = r["collision_ci95"]
+        cov = "" if r["coverage"] is None else (f"{100 * r['coverage']:.2f} [{100 * r['coverage_ci95'][0]:.2f}, "
+                                                 f"{100 * r['coverage_ci95'][1]:.2f}]")
+        print(f"{name:42s} {100 * r['collision_rate']:6.2f} [{100 * lo:5.2f}, {100 * hi:5.2f}] {cov:>22s} "
+              f"{r['infeasible_steps']:10d} {r['mean_speed']:6.2f}")
+    if args.out is not None:
+        args.out.write_text(json.dumps({"scenario": scenario.to_dict(), "rows": rows, "alpha": ALPHA,
+                                        "horizon": HORIZON, "recalibration": recal.to_dict()}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
