@@ -80,8 +80,8 @@ def main(argv=None) -> int:
         print(f"closed-loop radius at j = 1: {recal.radius[:, 0].round(3).tolist()}")
     if recal.certificate is not None:
         c = recal.certificate
-        print(f"certificate ({c.event}, {c.episodes} fresh episodes): {100 * c.level:.2f} % [{100 * c.interval[0]:.2f}, "
-              f"{100 * c.interval[1]:.2f}], holds {c.holds}")
+        print(f"certificate ({c.event}, {c.episodes} fresh episodes): {100 * c.level:.2f} % "
+              f"[{100 * c.interval[0]:.2f}, {100 * c.interval[1]:.2f}], holds {c.holds}")
     print(f"{'controller':42s} {'collisions %':>22s} {'coverage %':>22s} {'infeasible':>10s} {'speed':>6s}")
     for name, r in rows.items():
         lo, hi = r["collision_ci95"]
