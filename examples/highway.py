@@ -2,13 +2,13 @@
 
 The policy cruises toward 30 m/s and ignores the traffic. The simulator's vehicles (IDM car
 following, MOBIL lane changes, 21-24 m/s) react to the ego: those behind brake for it, those beside
-it change into its lane only where it need not brake hard. SPARC learns to predict the ``N``
-vehicles nearest the ego from the joint history of ego and vehicles, calibrates boxes around the
-predictions, and filters the policy's acceleration so that the ego keeps out of them. The same seeds
-are driven with and without the filter. Everything goes through the public API:
-:func:`sparc.pipeline.fit` on a :class:`sparc.data.TrajectoryDataset` of highway-env rollouts,
-:class:`sparc.safety.SafetyFilter`, and :class:`sparc.wrappers.SafetyFilterWrapper` with the state
-map :class:`NearestVehicles`.
+it change into its lane only where it need not brake hard. SPARC follows every vehicle within
+sensing range of the ego by identity, vehicles coming into range and leaving it, predicts each from
+its own history and the ego's state, calibrates boxes around the predictions, and filters the
+policy's acceleration so that the ego keeps out of them. The same seeds are driven with and without
+the filter. Everything goes through the public API: :func:`sparc.pipeline.fit` on a
+:class:`sparc.data.TrajectoryDataset` of highway-env rollouts, :class:`sparc.safety.SafetyFilter`,
+and :class:`sparc.wrappers.SafetyFilterWrapper` with the state map :class:`VehiclesInRange`.
 
     python examples/highway.py           # 110 rollouts to fit, 60 seeds per policy (about 5 minutes)
     python examples/highway.py --small   # 10 s episodes, a few rollouts (seconds; what the test runs)
@@ -57,17 +57,20 @@ the lateral position scaled by 2.5. Its approximations of highway-env's kinemati
   ``c`` = 15, 18 or 20); cars behind faster than ``c`` close in faster than assumed, and IDM makes
   them brake for the ego. The one-step lag costs at most ``(v - c) dt = 2`` m at 30 m/s.
 
-**The agents** (:class:`NearestVehicles`): the ``N`` vehicles nearest the ego (in ``(s, l)``) when
-the episode starts, followed by identity for the whole episode. The predictor reads each agent's
-history by slot, so a slot must hold the same vehicle for the whole window: re-choosing the nearest
-vehicles every step would put one vehicle's past in another's history
-(:class:`sparc.runtime.Runtime` and :class:`sparc.data.TrajectoryDataset` have no agent identities).
-Collisions with the vehicles not followed count all the same, and the table says how many there were.
+**The agents** (:class:`VehiclesInRange`): every vehicle within :data:`SENSING_RANGE` of the ego (in
+``(s, l)``, 60 m: about 2 s ahead and behind at the speed differences here), with its identity
+(highway-env's vehicle object). A vehicle that comes into range is a new agent, one that leaves it is
+forgotten (:meth:`sparc.runtime.Runtime.act` with ``ids``; in the data, slots with a NaN where empty,
+:mod:`sparc.tracks`); each keeps its own history, so no vehicle's past enters another's forecast.
+Collisions with vehicles out of range count all the same, and the table says how many there were.
 
 **Prediction and calibration**: :func:`sparc.pipeline.fit` on rollouts of a data-collection driver
 (IDM toward a random desired speed in ``[18, 32]`` m/s with a random time gap in ``[0.2, 2]`` s,
-plus noise), the paper's MLP on ``H = 5`` joint states (1 s), the jointly valid ``"joint"`` score at
-``alpha = 0.1``. Lane changes start abruptly in highway-env (the lateral speed jumps by 4-6 m/s in
+plus noise), the per-agent coupled forecaster (``FitConfig(predictor="coupled")``: each vehicle's
+last ``H = 5`` positions (1 s) and the ego's position and velocity, with its ego-free fallback), and
+the per-agent ``"agent"`` score at ``alpha = 0.1``, one radius per history length: a vehicle seen
+for one state stands still in the forecast, for two to four moves at constant velocity, from five
+on the model's. Lane changes start abruptly in highway-env (the lateral speed jumps by 4-6 m/s in
 one step), so the boxes' lateral half-width is about 1.2 m. The guarantee is for episodes
 exchangeable with the calibration rollouts; the filtered policy's are not (it follows closer and
 brakes differently), as in the paper's closed loop. The filter is the second-order CBF
@@ -77,6 +80,7 @@ brakes differently), as in the paper's closed loop. The filter is the second-ord
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -87,12 +91,12 @@ from gymnasium.wrappers import RescaleAction
 
 from sparc.data import TrajectoryDataset
 from sparc.metrics import clopper_pearson
-from sparc.mlp import TrainConfig
 from sparc.pipeline import FitConfig, fit
 from sparc.safety import SafetyFilter
 from sparc.scenarios import Scenario
 from sparc.simulation import Trajectories
 from sparc.systems import ControlAffineSystem
+from sparc.tracks import AgentSlots
 from sparc.wrappers import SafetyFilterWrapper
 
 ENV_ID = "highway-fast-v0"
@@ -102,6 +106,7 @@ FRAME_SPEED = 20.0  # m/s: c, the frame's speed along the road (the low end of t
 LATERAL_SCALE = 2.5  # l = 2.5 y: a car's width (2 m) becomes its length (5 m)
 D_SAFE = 8.0  # covers the overlap square |ds|, |dl| < 5 (corner 7.07) with room for small headings
 CRUISE_SPEED = 30.0  # m/s: what the policy drives toward
+SENSING_RANGE = 60.0  # m in (s, l): the vehicles this close to the ego are its agents
 ALPHA = 0.1
 
 
@@ -181,37 +186,34 @@ class HighwayEgo(ControlAffineSystem):
 EGO = HighwayEgo()
 
 
-class NearestVehicles:
-    """The state map ``(env, observation) -> (x: (3,), y: (N, 2))``: the :class:`HighwayEgo` state
-    and the ``(s, l)`` of the ``agents`` vehicles nearest the ego when the episode started, followed
-    by identity; read from ``env.unwrapped`` (highway-env's road), not from the observation."""
+class VehiclesInRange:
+    """The state map ``(env, observation) -> (x: (3,), y: (n, 2), ids)``: the :class:`HighwayEgo` state
+    and the ``(s, l)`` of every vehicle within ``sensing_range`` of the ego, with its identity (the
+    ``id`` of highway-env's vehicle object, unique while the episode's road lives); read from
+    ``env.unwrapped`` (highway-env's road), not from the observation."""
 
-    def __init__(self, agents: int, system: HighwayEgo = EGO):
-        self.agents, self.system = agents, system
-        self.tracked: list = []
+    def __init__(self, sensing_range: float = SENSING_RANGE, system: HighwayEgo = EGO):
+        self.sensing_range, self.system = float(sensing_range), system
+        self.ids: list = []  # the agents of the last call
         self._road, self._origin = None, 0.0
 
-    def __call__(self, env: gym.Env, observation=None) -> tuple[np.ndarray, np.ndarray]:
+    def __call__(self, env: gym.Env, observation=None) -> tuple[np.ndarray, np.ndarray, list]:
         sim = env.unwrapped
         ego = sim.vehicle
-        if sim.road is not self._road:  # a new episode (highway-env builds a new road): frame and agents
-            others = [v for v in sim.road.vehicles if v is not ego]
-            if len(others) < self.agents:
-                raise ValueError(f"the road has {len(others)} other vehicles; {self.agents} agents asked for")
-            distance = [np.hypot(v.position[0] - ego.position[0], LATERAL_SCALE * (v.position[1] - ego.position[1]))
-                        for v in others]
-            self.tracked = [others[i] for i in np.argsort(distance)[:self.agents]]
+        if sim.road is not self._road:  # a new episode (highway-env builds a new road): a new frame
             self._road, self._origin = sim.road, float(ego.position[0])
         shift = self._origin + self.system.frame_speed * sim.steps / sim.config["simulation_frequency"]
         x = np.array([ego.position[0] - shift, LATERAL_SCALE * ego.position[1], ego.speed * np.cos(ego.heading)])
-        y = np.array([[v.position[0] - shift, LATERAL_SCALE * v.position[1]] for v in self.tracked])
-        return x, y
+        others = [v for v in sim.road.vehicles if v is not ego]
+        y = np.array([[v.position[0] - shift, LATERAL_SCALE * v.position[1]] for v in others]).reshape(-1, 2)
+        near = np.hypot(y[:, 0] - x[0], y[:, 1] - x[1]) <= self.sensing_range
+        self.ids = [id(v) for v, keep in zip(others, near) if keep]
+        return x, y[near], list(self.ids)
 
-    def crashed_into_other(self, env: gym.Env) -> bool:
-        """Whether the ego crashed into a vehicle it did not follow."""
+    def crashed_out_of_range(self, env: gym.Env) -> bool:
+        """Whether the ego crashed into a vehicle that was not among its agents at the last step."""
         sim = env.unwrapped
-        return any(v.crashed and v is not sim.vehicle and all(v is not t for t in self.tracked)
-                   for v in sim.road.vehicles)
+        return any(v.crashed and v is not sim.vehicle and id(v) not in self.ids for v in sim.road.vehicles)
 
 
 def cruise(observation: np.ndarray) -> np.ndarray:
@@ -245,15 +247,18 @@ def collection_driver(rng: np.random.Generator):
 
 @dataclass(frozen=True, kw_only=True)
 class HighwayDescription(Scenario):
-    """What the fit is for: highway-fast-v0 with :func:`env_config`, ``agents`` followed vehicles,
+    """What the fit is for: highway-fast-v0 with :func:`env_config`, the vehicles within
+    ``sensing_range`` as agents that come and go (``slots``: the most in range at once in the data),
     :class:`HighwayEgo`. Only its description is used: :func:`sparc.pipeline.fit` takes a
     :class:`sparc.scenarios.Scenario` even when it is given the data, and highway-env, not SPARC,
     simulates these episodes, so this scenario cannot roll one out (``agent``, ``sample_initial``)."""
 
+    open_world = True
     dt: float = 1 / FREQUENCY
     steps: int = episode_steps(30.0)
     d_safe: float = D_SAFE
-    agents: int = 5
+    sensing_range: float = SENSING_RANGE
+    slots: int = 0
     duration: float = 30.0
 
     @property
@@ -266,25 +271,28 @@ class HighwayDescription(Scenario):
 
     @property
     def num_agents(self) -> int:
-        return self.agents
+        return self.slots
 
     def sample_initial(self, batch, rng):
         raise NotImplementedError("highway-env draws the episodes' starts")
 
     def to_dict(self) -> dict:
         return {"scenario": type(self).__name__, "env": ENV_ID, "config": env_config(self.duration), "dt": self.dt,
-                "steps": self.steps, "d_safe": self.d_safe, "agents": self.agents, "lateral_scale": LATERAL_SCALE,
-                "system": {"class": type(EGO).__name__, **vars(EGO)}, "agent": {"model": "highway-env IDMVehicle"}}
+                "steps": self.steps, "d_safe": self.d_safe, "sensing_range": self.sensing_range, "slots": self.slots,
+                "lateral_scale": LATERAL_SCALE, "system": {"class": type(EGO).__name__, **vars(EGO)},
+                "agent": {"model": "highway-env IDMVehicle"}}
 
 
-def rollout(env: gym.Env, state: NearestVehicles, driver, seed: int, steps: int) -> dict:
-    """One episode of ``driver`` from ``seed``: ego states ``x: (steps + 1, 3)``, agents
-    ``y: (steps + 1, N, 2)``, controls ``u: (steps, 1)`` and ``length``, the steps before a crash or
-    the time limit (later entries repeat the last state and count nothing). The step of a crash is
-    left out: the motion in it is the simulator's impact, not behaviour."""
+def rollout(env: gym.Env, state: VehiclesInRange, driver, seed: int, steps: int) -> dict:
+    """One episode of ``driver`` from ``seed``: ego states ``x: (steps + 1, 3)``, the agents in range
+    at each step in slots, ``y: (steps + 1, slots, 2)`` (NaN where a slot is empty;
+    :class:`sparc.tracks.AgentSlots`), controls ``u: (steps, 1)`` and ``length``, the steps before a
+    crash or the time limit (later entries repeat the last state and count nothing). The step of a
+    crash is left out: the motion in it is the simulator's impact, not behaviour."""
     env.reset(seed=seed)
-    x, y = state(env)
-    xs, ys, us, length = [x], [y], [], steps
+    slots = AgentSlots()
+    x, y, ids = state(env)
+    xs, ys, us, length = [x], [(slots.assign(ids), y)], [], steps
     for t in range(steps):
         u = driver(env)
         _, _, terminated, truncated, _ = env.step(u)
@@ -292,45 +300,55 @@ def rollout(env: gym.Env, state: NearestVehicles, driver, seed: int, steps: int)
         if terminated:
             length = t
             break
-        x, y = state(env)
+        x, y, ids = state(env)
         xs.append(x)
-        ys.append(y)
+        ys.append((slots.assign(ids), y))
         if truncated:
             length = t + 1
             break
-    pad = steps + 1 - len(xs)
-    return {"x": np.concatenate([xs, np.repeat(xs[-1:], pad, axis=0)]),
-            "y": np.concatenate([ys, np.repeat(ys[-1:], pad, axis=0)]),
-            "u": np.concatenate([us, np.zeros((steps - len(us), 1))]), "length": length}
+    ys += [ys[-1]] * (steps + 1 - len(xs))
+    xs += [xs[-1]] * (steps + 1 - len(xs))
+    agents = np.full((steps + 1, max(slots.capacity, 1), 2), np.nan)
+    for t, (where, positions) in enumerate(ys):
+        agents[t, where] = positions
+    return {"x": np.stack(xs), "y": agents, "u": np.concatenate([us, np.zeros((steps - len(us), 1))]),
+            "length": length}
 
 
 def collect(scenario: HighwayDescription, seeds, rng: np.random.Generator) -> TrajectoryDataset:
-    """Rollouts of :func:`collection_driver` from ``seeds`` as a :class:`TrajectoryDataset`."""
+    """Rollouts of :func:`collection_driver` from ``seeds`` as a :class:`TrajectoryDataset` of
+    :class:`HighwayDescription` with as many slots as the most vehicles in range at once."""
     # the driver and the state map read the simulator, not the observation: LiDAR is the cheapest one
-    env, state = make_env(scenario.duration, observation="LidarObservation"), NearestVehicles(scenario.agents)
+    env = make_env(scenario.duration, observation="LidarObservation")
+    state = VehiclesInRange(scenario.sensing_range)
     runs = [rollout(env, state, collection_driver(rng), int(s), scenario.steps) for s in seeds]
     env.close()
+    width = max(r["y"].shape[1] for r in runs)
+    agents = np.stack([np.pad(r["y"], ((0, 0), (0, width - r["y"].shape[1]), (0, 0)), constant_values=np.nan)
+                       for r in runs])
     x = np.stack([r["x"] for r in runs])  # (K, T + 1, 3)
     k, t1 = x.shape[:2]
     flat = x.reshape(k * t1, 3)
-    no_region = np.full((k, scenario.steps, scenario.agents, 2), np.nan)
+    no_region = np.full((k, scenario.steps, width, 2), np.nan)
     trajectories = Trajectories(
         vehicle_position=EGO.position(flat).reshape(k, t1, 2),
         vehicle_velocity=EGO.velocity(flat, np.zeros((k * t1, 1))).reshape(k, t1, 2),
-        agent_position=np.stack([r["y"] for r in runs]), control=np.stack([r["u"] for r in runs]),
+        agent_position=agents, control=np.stack([r["u"] for r in runs]),
         region_lower=no_region, region_upper=no_region.copy(), length=np.array([r["length"] for r in runs]))
-    description = scenario.to_dict()
+    description = dataclasses.replace(scenario, slots=width).to_dict()
     return TrajectoryDataset(trajectories, scenario.dt, description, description["agent"])
 
 
-def drive(env: gym.Env, policy, seed: int, state: NearestVehicles) -> dict:
-    """One episode of ``policy`` from ``seed``: whether the ego crashed (and into a vehicle not
-    followed), the distance (m) and time (s) it drove, and the filter's active and infeasible steps."""
+def drive(env: gym.Env, policy, seed: int, state: VehiclesInRange) -> dict:
+    """One episode of ``policy`` from ``seed``: whether the ego crashed (and into a vehicle out of
+    range), the distance (m) and time (s) it drove, the filter's active and infeasible steps and the
+    most agents in range at once."""
     observation, _ = env.reset(seed=seed)
-    state(env)  # choose the agents now (the wrapper's first step asks again, for the same road)
+    state(env)  # the frame of this episode (the wrapper's first step asks again, for the same road)
     sim = env.unwrapped
-    start, steps, active, infeasible, done = float(sim.vehicle.position[0]), 0, 0, 0, False
+    start, steps, active, infeasible, most, done = float(sim.vehicle.position[0]), 0, 0, 0, 0, False
     while not done:
+        most = max(most, len(state(env)[2]))
         observation, _, terminated, truncated, info = env.step(policy(observation))
         steps += 1
         safety = info.get("safety", {})
@@ -338,9 +356,9 @@ def drive(env: gym.Env, policy, seed: int, state: NearestVehicles) -> dict:
         infeasible += not safety.get("feasible", True)
         done = terminated or truncated
     crashed = bool(sim.vehicle.crashed)
-    return {"collided": crashed, "other": crashed and state.crashed_into_other(env),
+    return {"collided": crashed, "other": crashed and state.crashed_out_of_range(env),
             "distance": float(sim.vehicle.position[0]) - start, "time": steps / FREQUENCY, "steps": steps,
-            "active": active, "infeasible": infeasible}
+            "active": active, "infeasible": infeasible, "most_in_range": most}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -363,26 +381,29 @@ class Sizes:
         return cls(train=6, val=2, cal=10, epochs=5, episodes=8, duration=10.0)
 
 
-def run(*, small: bool = False, seed: int = 0, agents: int = 5, alpha: float = ALPHA) -> dict:
+def run(*, small: bool = False, seed: int = 0, sensing_range: float = SENSING_RANGE, alpha: float = ALPHA) -> dict:
     """Fit SPARC on highway-env rollouts, then drive :func:`cruise` with and without it from the
     same seeds; prints and returns the table's rows (per policy: counts, the collision rate's exact
     95 % interval, progress, the filter's activity), the seeds and the calibrated radius."""
     sizes = Sizes.small() if small else Sizes.default()
-    scenario = HighwayDescription(agents=agents, duration=sizes.duration, steps=episode_steps(sizes.duration))
+    scenario = HighwayDescription(sensing_range=sensing_range, duration=sizes.duration,
+                                  steps=episode_steps(sizes.duration))
     collect_seq, driver_seq, eval_seq = np.random.SeedSequence(seed).spawn(3)
     n_fit = sizes.train + sizes.val + sizes.cal
     start = time.perf_counter()
     data = collect(scenario, np.random.default_rng(collect_seq).integers(2**31, size=n_fit),
                    np.random.default_rng(driver_seq))
     config = FitConfig(train_trajectories=sizes.train, val_trajectories=sizes.val, cal_trajectories=sizes.cal,
-                       history=5, train=TrainConfig(epochs=sizes.epochs, batch_size=512), seed=seed)
+                       history=5, predictor="coupled", coupled={"max_epochs": sizes.epochs, "batch_size": 512},
+                       seed=seed)
+    scenario = dataclasses.replace(scenario, slots=data.trajectories.agent_position.shape[2])
     fitted = fit(scenario, config, data=data)
     fit_seconds = time.perf_counter() - start
     safety_filter = SafetyFilter(system=EGO, d_safe=D_SAFE, gamma=1.0, relative_degree=2, gamma2=1.0)
-    controller = fitted.controller("joint", alpha, safety_filter)
+    controller = fitted.controller("agent", alpha, safety_filter)
 
     seeds = [int(s) for s in np.random.default_rng(eval_seq).integers(2**31, size=sizes.episodes)]
-    alone, behind = NearestVehicles(agents), NearestVehicles(agents)
+    alone, behind = VehiclesInRange(sensing_range), VehiclesInRange(sensing_range)
     envs = {"policy alone": (make_env(sizes.duration), alone),
             f"behind SPARC (alpha = {alpha})": (SafetyFilterWrapper(make_env(sizes.duration), controller,
                                                                      state=behind, system=EGO), behind)}
@@ -399,19 +420,21 @@ def run(*, small: bool = False, seed: int = 0, agents: int = 5, alpha: float = A
                       "distance": float(np.mean([r["distance"] for r in runs])),
                       "mean_speed": sum(r["distance"] for r in runs) / sum(r["time"] for r in runs),
                       "active": sum(r["active"] for r in runs), "infeasible": sum(r["infeasible"] for r in runs),
-                      "steps": steps}
-    radius = controller.radius[0]
+                      "steps": steps, "most_in_range": max(r["most_in_range"] for r in runs)}
+    radius = controller.radius[-1, 0]  # agents seen for the full history, one step ahead
     print(table(rows))
-    print(f"\nSeeds {sizes.episodes} per policy, {sizes.duration:g} s episodes, N = {agents} vehicles followed. "
+    most = max(r["most_in_range"] for r in rows.values())
+    print(f"\nSeeds {sizes.episodes} per policy, {sizes.duration:g} s episodes, the vehicles within "
+          f"{sensing_range:g} m followed (up to {most} at once). "
           f"Fit: {n_fit} rollouts, {fit_seconds:.0f} s; driving: {time.perf_counter() - start:.0f} s. Boxes dt R = "
           f"{scenario.dt * radius[0]:.2f} m along, {scenario.dt * radius[1] / LATERAL_SCALE:.2f} m across the road, "
-          f"calibrated on {sizes.cal} rollouts (score 'joint').")
+          f"for vehicles seen for 5 states, calibrated per history length on {sizes.cal} rollouts (score 'agent').")
     return {"rows": rows, "seeds": seeds, "radius": radius.tolist(), "fitted": fitted}
 
 
 def table(rows: dict) -> str:
     """The markdown table of :func:`run`'s rows."""
-    header = ("| policy | episodes | collisions | collision % [95 % CI] | of them with a vehicle not followed "
+    header = ("| policy | episodes | collisions | collision % [95 % CI] | of them with a vehicle out of range "
               "| distance m / episode | mean speed m/s | filter active / infeasible steps |")
     lines = [header, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
     for name, r in rows.items():
@@ -427,9 +450,10 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--small", action="store_true", help="10 s episodes, a few rollouts (seconds)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--agents", type=int, default=5, help="vehicles followed as agents (N)")
+    parser.add_argument("--range", type=float, default=SENSING_RANGE, dest="sensing_range",
+                        help="the vehicles within this distance (m) of the ego are its agents")
     args = parser.parse_args(argv)
-    run(small=args.small, seed=args.seed, agents=args.agents)
+    run(small=args.small, seed=args.seed, sensing_range=args.sensing_range)
 
 
 if __name__ == "__main__":

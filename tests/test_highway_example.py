@@ -38,21 +38,22 @@ def test_ego_is_a_conformant_system():
 
 def test_ego_model_matches_highway_env_within_the_stated_bound():
     """One 0.2 s step of highway-env's ego and of HighwayEgo.step agree to ``a dt^2 / 2`` along the
-    road (Euler against the exact double integrator) and exactly across it and in speed."""
+    road (Euler against the exact double integrator) and exactly across it and in speed; the agents
+    are the vehicles within range, with stable ids."""
     env = hw.make_env(10.0, observation="LidarObservation")
     env.reset(seed=3)
-    state = hw.NearestVehicles(3)
+    state = hw.VehiclesInRange()
     dt = 1 / hw.FREQUENCY
     for a in (2.0, -3.0, 0.5, -5.0):
-        x, _ = state(env)
-        tracked = list(state.tracked)
+        x, y, ids = state(env)
         env.step(np.array([a], dtype=np.float32))
-        x_next, y_next = state(env)
+        x_next, y_next, ids_next = state(env)
         predicted = hw.EGO.step(x[None], np.array([[a]]), dt)[0]
         assert abs(x_next[0] - predicted[0]) <= 0.5 * abs(a) * dt ** 2 + 1e-9
         np.testing.assert_allclose(x_next[1:], predicted[1:], atol=1e-9)
-        assert all(v is t for v, t in zip(state.tracked, tracked))  # the same vehicles, step after step
-        assert y_next.shape == (3, 2)
+        assert 0 < len(ids) == len(y) and y.shape[1] == 2 and len(set(ids)) == len(ids)
+        assert np.all(np.hypot(*(y_next - x_next[:2]).T) <= hw.SENSING_RANGE)
+        assert len(set(ids) & set(ids_next)) > 0  # the same vehicles keep their ids from step to step
     env.close()
 
 

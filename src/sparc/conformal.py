@@ -429,7 +429,7 @@ class AgentCalibrator:
 
     An agent seen for ``a`` states is forecast by the model for that history length
     (:class:`sparc.prediction.PerAgentPredictor`); class ``c = min(a, C)``, ``C`` = ``classes``.
-    Each class has its own scales ``s_c: (k, 2)`` (RMS on the training split) and scores: per
+    Each class has its own scales ``s_c: (k, 2)`` (RMS on the training split, :meth:`fit`) and scores: per
     calibration episode, one ``(window, agent)`` pair of the class drawn uniformly among those
     whose agent was seen at the next step (``seed``), scored ``max_{j,c} |e_{j,c}| / s_{c,j,c}``
     over the horizons ``j`` at which it was still seen. Radii ``q_c s_c``: ``(C, k, 2)`` m/s.
@@ -445,6 +445,8 @@ class AgentCalibrator:
     score = "agent"
     event = "agent"
     multi_step = True
+    #: the fewest training errors of a class whose own RMS sets its scale (:meth:`fit`)
+    MIN_ERRORS = 30
 
     def __init__(self, classes: int, *, seed: int):
         self.classes = check_positive_int(classes, "classes")
@@ -467,19 +469,23 @@ class AgentCalibrator:
         return np.where(age > 0, np.minimum(age, self.classes) - 1, -1)
 
     def fit(self, train_residuals: AgentResiduals) -> AgentCalibrator:
-        """Fix the scales ``s_c`` of every class from the finite training errors."""
+        """Fix the scales ``s_c``: the RMS of the class's finite training errors at each horizon and
+        coordinate; where the class has fewer than :attr:`MIN_ERRORS` of them or they vanish (a
+        coordinate nobody moved in, e.g. cars keeping their lane), the RMS over every class
+        (scales are free, fixed before calibration: any choice keeps the guarantee)."""
         errors, age = self._check(train_residuals, "train_residuals")
         cls = self._class(age)
-        scales = np.empty((self.classes,) + errors.shape[3:])
-        for c in range(self.classes):
-            e = errors[cls == c]  # (S, k, 2)
-            count = np.isfinite(e).sum(axis=0)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                scales[c] = np.sqrt(np.nansum(e ** 2, axis=0) / count)
-            if not np.all(scales[c] > 0):
-                seen = f"{c + 1}{' or more' if c + 1 == self.classes else ''}"
-                raise ConfigError(f"training residuals of agents seen for {seen} states must not vanish at any "
-                                  f"horizon or coordinate; got RMS {scales[c].tolist()} from {int(count.min())} errors")
+        with np.errstate(invalid="ignore", divide="ignore"):
+            def rms(e):
+                return np.sqrt(np.nansum(e ** 2, axis=0) / np.isfinite(e).sum(axis=0)), np.isfinite(e).sum(axis=0)
+            pooled, total = rms(errors[cls >= 0])
+            scales = np.empty((self.classes,) + errors.shape[3:])
+            for c in range(self.classes):
+                own, count = rms(errors[cls == c])  # (k, 2)
+                scales[c] = np.where((count >= self.MIN_ERRORS) & (own > 0), own, pooled)
+        if not np.all(scales > 0):
+            raise ConfigError(f"training residuals must not vanish at any horizon or coordinate; got RMS over every "
+                              f"history length {pooled.tolist()} from {int(total.min())} errors")
         self.scales = scales
         return self
 

@@ -183,4 +183,4 @@ class SPARCController(Controller):
         result = self.filter(obs.x, obs.u_ref, boxes, lead_time=np.tile(self._lead, agents),
                              present=np.repeat(present, k, axis=1))
         return Action(u=result.u, region=BoxRegion(region.centre[:, :, 0], half[:, :, 0]), filter=result,
-                      horizon_region=region if k > 1 else None)
+                      horizon_region=region)  # k = 1 too: the per-agent event is counted on it

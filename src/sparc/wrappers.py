@@ -26,8 +26,9 @@ from sparc.systems import ControlAffineSystem
 
 __all__ = ["SafetyFilterWrapper"]
 
-#: ``state(env, observation) -> (x: (n,), y: (N, 2))``: the system's state and the agents' positions
-StateMap = Callable[[gym.Env, object], tuple[np.ndarray, np.ndarray]]
+#: ``state(env, observation) -> (x: (n,), y: (N, 2))``: the system's state and the agents' positions;
+#: or ``(x, y, ids)`` for agents that come and go (one hashable id per row of ``y``, any ``N``)
+StateMap = Callable[[gym.Env, object], tuple]
 
 
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -35,12 +36,14 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     The policy's action is the reference ``u_ref: (m,)``; ``state(env, observation)`` gives the
     system's state ``x: (n,)`` and the agents' positions ``y: (N, 2)`` (read from the observation
-    or from ``env.unwrapped``), ``system`` (default ``env.unwrapped.system``) the dynamics the
-    filter assumes. A :class:`sparc.runtime.Runtime` keeps the joint history and calls the
-    controller; its control, clipped to the action space, is what ``env`` applies.
+    or from ``env.unwrapped``), and for agents that come and go their ``ids`` as a third item
+    (:meth:`sparc.runtime.Runtime.act`); ``system`` (default ``env.unwrapped.system``) the
+    dynamics the filter assumes. A :class:`sparc.runtime.Runtime` keeps the joint history and
+    calls the controller; its control, clipped to the action space, is what ``env`` applies.
     ``info["safety"]`` holds ``u_ref``, the applied ``u``, and for filtering controllers the
     barrier margin ``h: (N,)``, ``active``, ``feasible`` (False: the fallback control was applied
-    and the guarantee is void at that step), ``fault`` and the region's ``lower``, ``upper``.
+    and the guarantee is void at that step), ``fault`` and the region's ``lower``, ``upper`` (with
+    ids, their ``ids``, in that order).
     Its constructor arguments are recorded as Gymnasium's own wrappers' are
     (``gymnasium.utils.RecordConstructorArgs``), so ``gymnasium.make(env.spec)`` makes the wrapped
     env again.
@@ -73,16 +76,25 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def step(self, action):
         if self._obs is None:
             raise gym.error.ResetNeeded("call reset before step")
-        x, y = self.state(self.env, self._obs)
+        x, y, ids = self._state(self._obs)
         u_ref = as_array(action, "action", shape=self.action_space.shape)
-        u, step = self.runtime.act(x, y, u_ref)
+        u, step = self.runtime.act(x, y, u_ref, ids=ids)
         u = np.clip(u, self.action_space.low, self.action_space.high)
         obs, reward, terminated, truncated, info = self.env.step(u)
-        self.runtime.observe(self.state(self.env, obs)[1])
+        _, y_next, ids_next = self._state(obs)
+        self.runtime.observe(y_next, ids=ids_next)
         self._obs = obs
-        safety = {"u_ref": u_ref.copy(), "u": u}
+        safety = {"u_ref": u_ref.copy(), "u": u, **({} if ids is None else {"ids": step.ids})}
         if step.margin is not None:
             safety.update(h=step.margin.copy(), active=step.active, feasible=step.feasible, fault=step.fault)
         if step.lower is not None:
             safety.update(lower=step.lower.copy(), upper=step.upper.copy())
         return obs, reward, terminated, truncated, {**info, "safety": safety}
+
+    def _state(self, observation) -> tuple:
+        """``(x, y, ids or None)`` of the state map."""
+        state = self.state(self.env, observation)
+        if not isinstance(state, tuple) or len(state) not in (2, 3):
+            raise ConfigTypeError(f"state(env, observation) must return (x, y) or (x, y, ids); got "
+                                  f"{type(state).__name__} of length {len(state) if isinstance(state, tuple) else '-'}")
+        return state if len(state) == 3 else (*state, None)
