@@ -1,12 +1,15 @@
 import re
 from pathlib import Path
 
+import pytest
+
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def test_readme_example_runs():
+@pytest.mark.parametrize("marker", ["readme-example", "readme-example-crowd"])
+def test_readme_example_runs(marker):
     text = README.read_text()
-    block = re.search(r"<!-- readme-example -->\s*```python\n(.*?)```", text, re.S).group(1)
+    block = re.search(rf"<!-- {marker} -->\s*```python\n(.*?)```", text, re.S).group(1)
     exec(compile(block, "README example", "exec"), {"__name__": "readme_example"})
 
 

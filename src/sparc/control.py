@@ -26,7 +26,8 @@ class Observation(NamedTuple):
     the joint history window ``(batch, H, F)`` and the reference control ``u_ref: (batch, m)``;
     for agents that come and go (:mod:`sparc.tracks`), ``present: (batch, N)`` bool (None: every
     slot holds an agent; empty slots are NaN in ``y`` and the window) and ``age: (batch, N)``, the
-    states each slot's agent has been seen for, this one included (0: empty)."""
+    states each slot's agent has been seen for, this one included (0: empty; None with ``present``
+    None: ``t + 1`` for every agent)."""
 
     t: int
     x: np.ndarray

@@ -134,7 +134,7 @@ class Runtime:
                 raise ShapeError(f"present must be a bool array (batch, N) = {y.shape[:2]}, one flag per agent slot; "
                                  f"got {present.dtype} {present.shape}")
             y = np.where(present[..., None], y, np.nan)
-        self._age = advance_ages(self._age, np.ones(y.shape[:2], bool) if present is None else present)
+            self._age = advance_ages(self._age, present)  # a closed world's ages are t + 1 (Observation.age None)
         u_prev = u_ref if self._u_prev is None else self._u_prev
         window = self._buffer.push(joint_state(self.system.position(x), self.system.velocity(x, u_prev), y))
         age = self._age
@@ -144,7 +144,7 @@ class Runtime:
             u = action.u
         else:
             obs = Observation(self.t, x[rows], y[rows], window[rows], u_ref[rows],
-                              None if present is None else present[rows], age[rows])
+                              None if present is None else present[rows], None if age is None else age[rows])
             action = self.controller.act(obs)
             u = u_ref.astype(np.result_type(u_ref, action.u))
             u[rows] = action.u
