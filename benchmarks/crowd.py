@@ -8,10 +8,12 @@ constant velocity, calibrated per history length (:class:`sparc.conformal.AgentC
 ``"agent"``), and driven on the same seeds by: the reference (constant speed, no filter), SPARC with
 the path filter on the open-loop radii, SPARC on the closed-loop radii
 (:func:`sparc.pipeline.recalibrate_closed_loop`, certified on fresh rollouts), and SPARC with constant
-velocity in place of the coupled model. Printed per controller: collision rate with its exact 95 %
-interval, coverage of the calibrated event with its 95 % interval (per episode, every (step, agent)
-pair of an agent present at the step whose next positions were seen), the nominal level, infeasible
-steps and mean speed.
+velocity in place of the coupled model, and SPARC on the ``"agent_episode"`` score (every agent at
+every step of an episode, jointly). Printed per controller: collision rate with its exact 95 %
+interval, coverage of its calibrated event with its 95 % interval (``"agent"``: per episode, every
+(step, agent) pair of an agent present at the step whose next positions were seen;
+``"horizon_episode"``: episodes), the nominal level, infeasible steps, mean speed and the mean area
+of the one-step boxes.
 """
 
 from __future__ import annotations
@@ -59,7 +61,9 @@ def main(argv=None) -> int:
     controllers = {"reference": ReferenceController(),
                    "sparc_path coupled, open loop": fits["coupled"].controller("agent", ALPHA, path, open_loop=True),
                    "sparc_path constant velocity, open loop": fits["constant_velocity"].controller("agent", ALPHA,
-                                                                                                    path)}
+                                                                                                    path),
+                   "sparc_path coupled agent_episode, open loop": fits["coupled"].controller("agent_episode", ALPHA,
+                                                                                             path)}
     if recal.radius is not None:
         controllers["sparc_path coupled, closed loop"] = fits["coupled"].with_closed_loop(recal).controller(
             "agent", ALPHA, path)
@@ -70,7 +74,7 @@ def main(argv=None) -> int:
                       "coverage": m.coverage_event, "coverage_ci95": None if m.coverage_event_ci95 is None
                       else list(m.coverage_event_ci95), "nominal": None if m.alpha is None else 1 - m.alpha,
                       "infeasible_steps": m.infeasible_steps, "mean_speed": m.mean_speed,
-                      "mean_region_area_m2": m.mean_region_area, "episodes": m.episodes}
+                      "mean_region_area_m2": m.mean_region_area, "episodes": m.episodes, "event": m.event}
     print(f"CrowdScenario: {scenario.pedestrians} slots, arrivals {scenario.arrival_rate}/s, {scenario.steps} steps; "
           f"alpha {ALPHA}, k = {HORIZON}; fits {fit_seconds:.0f} s, closed-loop calibration {recal_seconds:.0f} s "
           f"({recal.iterations} iterations, converged {recal.converged}); {episodes} episodes per controller")
@@ -82,13 +86,15 @@ def main(argv=None) -> int:
         c = recal.certificate
         print(f"certificate ({c.event}, {c.episodes} fresh episodes): {100 * c.level:.2f} % "
               f"[{100 * c.interval[0]:.2f}, {100 * c.interval[1]:.2f}], holds {c.holds}")
-    print(f"{'controller':42s} {'collisions %':>22s} {'coverage %':>22s} {'infeasible':>10s} {'speed':>6s}")
+    print(f"{'controller':46s} {'collisions %':>22s} {'event':>16s} {'coverage %':>22s} {'infeasible':>10s} "
+          f"{'speed':>6s} {'area m2':>8s}")
     for name, r in rows.items():
         lo, hi = r["collision_ci95"]
         cov = "" if r["coverage"] is None else (f"{100 * r['coverage']:.2f} [{100 * r['coverage_ci95'][0]:.2f}, "
                                                  f"{100 * r['coverage_ci95'][1]:.2f}]")
-        print(f"{name:42s} {100 * r['collision_rate']:6.2f} [{100 * lo:5.2f}, {100 * hi:5.2f}] {cov:>22s} "
-              f"{r['infeasible_steps']:10d} {r['mean_speed']:6.2f}")
+        area = "" if r["mean_region_area_m2"] is None else f"{r['mean_region_area_m2']:.3f}"
+        print(f"{name:46s} {100 * r['collision_rate']:6.2f} [{100 * lo:5.2f}, {100 * hi:5.2f}] {r['event'] or '':>16s} "
+              f"{cov:>22s} {r['infeasible_steps']:10d} {r['mean_speed']:6.2f} {area:>8s}")
     if args.out is not None:
         args.out.write_text(json.dumps({"scenario": scenario.to_dict(), "rows": rows, "alpha": ALPHA,
                                         "horizon": HORIZON, "recalibration": recal.to_dict()}, indent=1))

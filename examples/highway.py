@@ -68,10 +68,12 @@ Collisions with vehicles out of range count all the same, and the table says how
 (IDM toward a random desired speed in ``[18, 32]`` m/s with a random time gap in ``[0.2, 2]`` s,
 plus noise), the per-agent coupled forecaster (``FitConfig(predictor="coupled")``: each vehicle's
 last ``H = 5`` positions (1 s) and the ego's position and velocity, with its ego-free fallback), and
-the per-agent ``"agent"`` score at ``alpha = 0.1``, one radius per history length: a vehicle seen
-for one state stands still in the forecast, for two to four moves at constant velocity, from five
-on the model's. Lane changes start abruptly in highway-env (the lateral speed jumps by 4-6 m/s in
-one step), so the boxes' lateral half-width is about 1.2 m. The guarantee is for episodes
+the ``"agent_episode"`` score at ``alpha = 0.1``: every vehicle in range, at every step of an
+episode, in its box, jointly (the paper's trajectory-level guarantee, for a changing set), with
+box shapes per history length: a vehicle seen for one state stands still in the forecast, for two
+to four moves at constant velocity, from five on the model's. (The per-pair ``"agent"`` score
+covers 90 % of (step, vehicle) pairs; lane changes are rare among them, so its boxes are a few
+centimetres wide.) The guarantee is for episodes
 exchangeable with the calibration rollouts; the filtered policy's are not (it follows closer and
 brakes differently), as in the paper's closed loop. The filter is the second-order CBF
 (``relative_degree=2``: the barrier is on the position, the input an acceleration).
@@ -107,6 +109,7 @@ LATERAL_SCALE = 2.5  # l = 2.5 y: a car's width (2 m) becomes its length (5 m)
 D_SAFE = 8.0  # covers the overlap square |ds|, |dl| < 5 (corner 7.07) with room for small headings
 CRUISE_SPEED = 30.0  # m/s: what the policy drives toward
 SENSING_RANGE = 60.0  # m in (s, l): the vehicles this close to the ego are its agents
+SCORE = "agent_episode"  # every vehicle in range at every step of an episode, jointly
 ALPHA = 0.1
 
 
@@ -400,7 +403,7 @@ def run(*, small: bool = False, seed: int = 0, sensing_range: float = SENSING_RA
     fitted = fit(scenario, config, data=data)
     fit_seconds = time.perf_counter() - start
     safety_filter = SafetyFilter(system=EGO, d_safe=D_SAFE, gamma=1.0, relative_degree=2, gamma2=1.0)
-    controller = fitted.controller("agent", alpha, safety_filter)
+    controller = fitted.controller(SCORE, alpha, safety_filter)
 
     seeds = [int(s) for s in np.random.default_rng(eval_seq).integers(2**31, size=sizes.episodes)]
     alone, behind = VehiclesInRange(sensing_range), VehiclesInRange(sensing_range)
@@ -428,7 +431,7 @@ def run(*, small: bool = False, seed: int = 0, sensing_range: float = SENSING_RA
           f"{sensing_range:g} m followed (up to {most} at once). "
           f"Fit: {n_fit} rollouts, {fit_seconds:.0f} s; driving: {time.perf_counter() - start:.0f} s. Boxes dt R = "
           f"{scenario.dt * radius[0]:.2f} m along, {scenario.dt * radius[1] / LATERAL_SCALE:.2f} m across the road, "
-          f"for vehicles seen for 5 states, calibrated per history length on {sizes.cal} rollouts (score 'agent').")
+          f"for vehicles seen for 5 states, calibrated on {sizes.cal} rollouts (score {SCORE!r}).")
     return {"rows": rows, "seeds": seeds, "radius": radius.tolist(), "fitted": fitted}
 
 

@@ -231,15 +231,17 @@ def test_coupled_and_constant_velocity_fits_save_and_load(crowd, tmp_path):
                            predictor=predictor, coupled={"max_epochs": 2, "batch_size": 512})
         fitted = fit(scenario, config, data=data)
         classes = 2 if predictor == "constant_velocity" else 5  # constant velocity reads two states, the model five
-        assert sorted(fitted.calibrators) == ["agent"]
+        assert sorted(fitted.calibrators) == ["agent", "agent_episode"]
         assert fitted.calibrators["agent"].radius(0.1).shape == (classes, 4, 2)
+        np.testing.assert_array_equal(fitted.calibrators["agent_episode"].scales, fitted.calibrators["agent"].scales)
         loaded = FittedSPARC.load(fitted.save(tmp_path / f"{predictor}.sparc"), scenario=scenario)
         assert loaded.config == config
         windows = np.random.default_rng(0).normal(size=(7, classes, 4 + 2 * 3)).astype(np.float32)
         age = np.array([[0, 1, 5]] * 7)
         np.testing.assert_array_equal(loaded.predictor.predict_agents(windows, age),
                                       fitted.predictor.predict_agents(windows, age))
-        np.testing.assert_array_equal(loaded.calibrators["agent"].radius(0.1), fitted.calibrators["agent"].radius(0.1))
+        for score in ("agent", "agent_episode"):
+            np.testing.assert_array_equal(loaded.calibrators[score].radius(0.1), fitted.calibrators[score].radius(0.1))
         summary = summarise(simulate(scenario, loaded.controller("agent", 0.1, FILTERS["path"]), episodes=20, seed=1))
         assert summary.event == "agent" and summary.coverage_event is not None
 
@@ -255,3 +257,49 @@ def test_closed_loop_recalibration_on_a_changing_set(crowd):
                                      ClosedLoopConfig(trajectories=200, certify_trajectories=200, max_iterations=3))
     assert result.radius is None or result.radius.shape == (2, 4, 2)
     assert result.certificate is None or result.certificate.event == "agent"
+
+
+def test_the_tally_counts_what_the_calibration_scores(crowd):
+    """Oracle linking the two sides: on recorded closed-loop episodes, the simulator's pairs and their
+    coverage (each box while its agent is seen) are exactly the calibration's pairs (finite scores) and
+    those scoring <= q, for the radius q s_c the controller used; and an episode is covered iff its
+    largest score is <= q (the agent_episode score)."""
+    from sparc.data import TrajectoryDataset
+
+    scenario, data = crowd
+    predictor = PerAgentPredictor(ConstantVelocity(4, scenario.dt))
+    parts = data.split({"train": 100, "cal": 200}, seed=1)
+    cal = AgentCalibrator(2, score="agent_episode").fit(agent_residuals(predictor, parts["train"]))
+    cal.conformalize(agent_residuals(predictor, parts["cal"]))
+    controller = SPARCController(predictor, cal.radius(0.3), FILTERS["path"], DT, score=cal.score, alpha=0.3,
+                                 event=cal.event)
+    sim = simulate(scenario, controller, episodes=40, seed=9, record=40)
+    recorded = TrajectoryDataset(sim.trajectories, scenario.dt, scenario.to_dict(), {})
+    scores, _ = cal.pair_scores(agent_residuals(predictor, recorded))
+    q = cal.radius(0.3)[0, 0, 0] / cal.scales[0, 0, 0]
+    s = sim.summary
+    np.testing.assert_array_equal(s.horizon_pairs, np.isfinite(scores).sum(axis=(1, 2)))
+    np.testing.assert_array_equal(s.horizon_agent_covered, (scores <= q).sum(axis=(1, 2)))
+    covered = np.nanmax(np.where(np.isfinite(scores), scores, 0.0), axis=(1, 2)) <= q
+    np.testing.assert_array_equal(s.horizon_covered == s.horizon_steps, covered)
+    assert 0 < covered.sum() < 40  # both kinds of episode occur
+    traj = sim.trajectories  # the boxes' area: of the agents present only (an empty slot's box is NaN)
+    area = np.nansum(np.prod(traj.region_upper - traj.region_lower, axis=3), axis=2).mean(axis=1)
+    np.testing.assert_allclose(s.region_area, area, rtol=1e-12)
+
+
+def test_episode_coverage_of_the_agent_episode_score(crowd):
+    """Every agent at every window of a fresh episode in its boxes with probability k/(n+1)."""
+    scenario, data = crowd
+    predictor = PerAgentPredictor(ConstantVelocity(5, scenario.dt))
+    parts = data.split({"train": 50, "cal": 150, "test": 200}, seed=2)
+    cal = AgentCalibrator(2, score="agent_episode").fit(agent_residuals(predictor, parts["train"]))
+    cal.conformalize(agent_residuals(predictor, parts["cal"]))
+    test = AgentCalibrator(2, score="agent_episode")
+    test.scales = cal.scales
+    test.conformalize(agent_residuals(predictor, parts["test"]))
+    alpha = 0.2
+    q = cal.radius(alpha)[0, 0, 0] / cal.scales[0, 0, 0]
+    expected = conformal_rank(150, alpha) / 151
+    sd = np.sqrt(expected * (1 - expected) * (1 / 200 + 1 / 152))
+    assert abs(np.mean(test.scores <= q) - expected) < 4 * sd

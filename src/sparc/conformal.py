@@ -429,30 +429,45 @@ class AgentCalibrator:
 
     An agent seen for ``a`` states is forecast by the model for that history length
     (:class:`sparc.prediction.PerAgentPredictor`); class ``c = min(a, C)``, ``C`` = ``classes``.
-    Each class has its own scales ``s_c: (k, 2)`` (RMS on the training split, :meth:`fit`) and scores: per
-    calibration episode, one ``(window, agent)`` pair of the class drawn uniformly among those
-    whose agent was seen at the next step (``seed``), scored ``max_{j,c} |e_{j,c}| / s_{c,j,c}``
-    over the horizons ``j`` at which it was still seen. Radii ``q_c s_c``: ``(C, k, 2)`` m/s.
+    Each class has its own scales ``s_c: (k, 2)`` (RMS on the training split, :meth:`fit`); a
+    (window, agent) pair whose agent was seen at the next step is scored ``max_{j,c'} |e_{j,c'}| /
+    s_{c,j,c'}`` over the horizons ``j`` at which its agent was still seen. Radii ``q_c s_c``:
+    ``(C, k, 2)`` m/s.
 
-    Guarantee (``"agent"``): in a new episode exchangeable with the calibration ones, a pair of
-    class ``c`` drawn the same way lies in its ``k`` boxes (as far as its agent is seen) with
-    probability ``>= 1 - alpha``, for every class: split conformal on one score per episode,
-    episodes independent. An episode without a pair of the class has no score for it
-    (``scores[i, c]`` NaN), so the bound is conditional on the class occurring. Residuals:
-    :class:`AgentResiduals`.
+    * ``"agent"`` (event ``"agent"``): per calibration episode and class, the score of one pair of
+      the class drawn uniformly (``seed``), and ``q_c`` each class's quantile. In a new episode
+      exchangeable with the calibration ones, a pair of class ``c`` drawn the same way lies in its
+      ``k`` boxes (as far as its agent is seen) with probability ``>= 1 - alpha``, for each class:
+      split conformal on one score per episode, episodes independent. An episode without a pair of
+      the class has no score for it (``scores[i, c]`` NaN): the bound is conditional on the class
+      occurring.
+    * ``"agent_episode"`` (event ``"horizon_episode"``): per episode the largest score of all its
+      pairs (0 for an episode without one), one quantile ``q`` for every class: every agent present,
+      from every window of the episode, lies in its boxes with probability ``>= 1 - alpha`` (the
+      paper's trajectory-level guarantee for a changing set).
+
+    Residuals: :class:`AgentResiduals`.
     """
 
-    score = "agent"
-    event = "agent"
+    SCORES = ("agent", "agent_episode")
     multi_step = True
     #: the fewest training errors of a class whose own RMS sets its scale (:meth:`fit`)
     MIN_ERRORS = 30
 
-    def __init__(self, classes: int, *, seed: int):
+    def __init__(self, classes: int, *, score: str = "agent", seed: int | None = None):
         self.classes = check_positive_int(classes, "classes")
-        self.seed = check_positive_int(seed, "seed", minimum=0)
+        self.score = check_choice(score, "score", self.SCORES)
+        if seed is None and score == "agent":
+            raise ConfigTypeError("AgentCalibrator('agent') needs seed= for its draws of one pair per episode and "
+                                  "class, derived from the run's seed; got None")
+        self.seed = None if seed is None else check_positive_int(seed, "seed", minimum=0)
         self.scales: np.ndarray | None = None  # (C, k, 2)
-        self.scores: np.ndarray | None = None  # (K, C), NaN where an episode has no pair of the class
+        self.scores: np.ndarray | None = None  # (K, C), NaN where an episode has no pair of the class; (K,)
+
+    @property
+    def event(self) -> str:
+        """``"agent"``, or ``"horizon_episode"`` for ``"agent_episode"``."""
+        return "agent" if self.score == "agent" else "horizon_episode"
 
     def _check(self, residuals, name: str) -> AgentResiduals:
         if not isinstance(residuals, AgentResiduals):
@@ -505,10 +520,14 @@ class AgentCalibrator:
         return np.where(cls >= 0, scores, np.nan), cls
 
     def conformalize(self, cal_residuals: AgentResiduals, lengths=None) -> AgentCalibrator:
-        """One drawn pair per episode and class (class docstring); ``lengths`` are not needed
-        (steps after an episode finished hold NaN errors)."""
+        """One drawn pair per episode and class, or each episode's largest score (class docstring);
+        ``lengths`` are not needed (steps after an episode finished hold NaN errors)."""
         scores, cls = self.pair_scores(cal_residuals)
         k = scores.shape[0]
+        if self.score == "agent_episode":
+            flat = scores.reshape(k, -1)
+            self.scores = np.max(np.where(np.isnan(flat), 0.0, flat), axis=1, initial=0.0)
+            return self
         flat, cls = scores.reshape(k, -1), cls.reshape(k, -1)
         u = np.random.default_rng(self.seed).random((k, self.classes))
         self.scores = np.full((k, self.classes), np.nan)
@@ -525,7 +544,7 @@ class AgentCalibrator:
         """A copy, scales kept, conformalized on other residuals with draws from ``seed``."""
         if weighting not in (None, "episode"):
             raise ConfigError(f"the agent score draws one pair per episode and class; got weighting={weighting!r}")
-        new = AgentCalibrator(self.classes, seed=self.seed if seed is None else seed)
+        new = AgentCalibrator(self.classes, score=self.score, seed=self.seed if seed is None else seed)
         new.scales = self.scales
         return new.conformalize(residuals)
 
@@ -547,8 +566,11 @@ class AgentCalibrator:
     def radius(self, alpha: float, *, on_infinite: str = "inf") -> np.ndarray:
         """Half-widths ``(C, k, 2)`` in m/s: ``q_c s_c`` per class, ``q_c`` the conformal quantile
         of the class's scores (``inf`` where they are too few for ``alpha``)."""
+        scores = self._conformalized()
+        if self.score == "agent_episode":
+            return conformal_quantile(scores, alpha, on_infinite=on_infinite) * self.scales
         q = np.array([conformal_quantile(column[np.isfinite(column)], alpha, on_infinite=on_infinite)
-                      if np.isfinite(column).any() else np.inf for column in self._conformalized().T])
+                      if np.isfinite(column).any() else np.inf for column in scores.T])
         return q[:, None, None] * self.scales
 
     def to_dict(self) -> dict:
@@ -558,20 +580,20 @@ class AgentCalibrator:
 
     @classmethod
     def from_dict(cls, state: dict) -> AgentCalibrator:
-        cal = cls(state["classes"], seed=state["seed"])
+        cal = cls(state["classes"], score=state["score"], seed=state["seed"])
         cal.scales = as_array(state["scales"], "scales", ndim=3)
-        scores = as_array(state["scores"], "scores", ndim=2)
-        cal.scores = np.where(scores >= 0, scores, np.nan)
+        scores = as_array(state["scores"], "scores", ndim=1 if cal.score == "agent_episode" else 2)
+        cal.scores = np.where(scores >= 0, scores, np.nan)  # -1: an episode without a pair of the class
         return cal
 
 
 def calibrator_from_dict(state: dict) -> ConformalCalibrator:
     """A stored calibrator (:meth:`ConformalCalibrator.to_dict`) of the class whose scores hold its
     score."""
-    if state.get("score") == AgentCalibrator.score:
+    if state.get("score") in AgentCalibrator.SCORES:
         return AgentCalibrator.from_dict(state)
     for cls in (ConformalCalibrator, HorizonCalibrator):
         if state.get("score") in cls.SCORES:
             return cls.from_dict(state)
-    raise ConfigError(f"unknown calibrator score {state.get('score')!r}; choose one of "
-                      f"{', '.join(map(repr, ConformalCalibrator.SCORES + HorizonCalibrator.SCORES))}")
+    known = ConformalCalibrator.SCORES + HorizonCalibrator.SCORES + AgentCalibrator.SCORES
+    raise ConfigError(f"unknown calibrator score {state.get('score')!r}; choose one of {', '.join(map(repr, known))}")

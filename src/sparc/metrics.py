@@ -125,6 +125,8 @@ class EpisodeTally:
             self.regions[sel] += live_sel
             self.covered_hit[at] = inside[first]
             area = np.broadcast_to(action.region.area(), live_sel.shape + y_next.shape[1:2])
+            if present is not None:  # the boxes of the agents there
+                area = np.where(present[sel], area, 0.0)
             self.area_sum[sel] += area.sum(axis=1) * live_sel
         if action.horizon_region is not None:
             self._pending.append([action.horizon_region, t, live_sel, sel, None if present is None else present[sel]])

@@ -152,9 +152,10 @@ class FitConfig:
     def scores(self) -> tuple[str, ...]:
         """The calibrations made: the paper's and the joint one-step scores, and for ``horizon >
         1`` the two multi-step scores and the length-weighted ``"horizon_agent"`` (:data:`POOLED`);
-        for a per-agent predictor, ``"agent"``."""
+        for a per-agent predictor, ``"agent"`` and ``"agent_episode"``
+        (:class:`sparc.conformal.AgentCalibrator`)."""
         if self.per_agent:
-            return (AgentCalibrator.score,)
+            return AgentCalibrator.SCORES
         return SCORES + (HorizonCalibrator.SCORES + (POOLED,) if self.horizon > 1 else ())
 
     def to_dict(self) -> dict:
@@ -448,8 +449,7 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
 
     start = time.perf_counter()
     if config.per_agent:
-        calibrators = {AgentCalibrator.score: AgentCalibrator(predictor.classes, seed=seeds["calibrate"]).fit(
-            residuals(predictor, parts["train"])).conformalize(residuals(predictor, parts["cal"]))}
+        calibrators = _calibrate_per_agent(predictor, parts["train"], parts["cal"], seeds["calibrate"])
     else:
         calibrators = calibrate(predictor, parts["train"], parts["cal"], horizon=config.horizon,
                                 seed=seeds["calibrate"])
@@ -460,6 +460,20 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
         fitted = fitted.with_closed_loop(recalibrate_closed_loop(fitted, scenario, safety_filter, score, alpha,
                                                                  closed_loop, executor=executor))
     return fitted
+
+
+def _calibrate_per_agent(predictor: PerAgentPredictor, train: TrajectoryDataset, cal: TrajectoryDataset,
+                         seed: int) -> dict[str, AgentCalibrator]:
+    """Both per-agent scores (:class:`sparc.conformal.AgentCalibrator`), scales from ``train``'s
+    errors, conformalized on ``cal``'s (``"agent"``'s draws from ``seed``)."""
+    scales = AgentCalibrator(predictor.classes, score="agent_episode").fit(residuals(predictor, train)).scales
+    cal_res = residuals(predictor, cal)
+    out = {}
+    for score in AgentCalibrator.SCORES:
+        out[score] = AgentCalibrator(predictor.classes, score=score, seed=seed)
+        out[score].scales = scales
+        out[score].conformalize(cal_res)
+    return out
 
 
 def _train_per_agent(parts: dict, config: FitConfig, dt: float, seed: int) -> tuple[PerAgentPredictor, dict]:
