@@ -303,3 +303,76 @@ def test_episode_coverage_of_the_agent_episode_score(crowd):
     expected = conformal_rank(150, alpha) / 151
     sd = np.sqrt(expected * (1 - expected) * (1 / 200 + 1 / 152))
     assert abs(np.mean(test.scores <= q) - expected) < 4 * sd
+
+
+def test_the_agent_event_is_certified_per_history_length(crowd):
+    """The simulator counts each class's pairs apart; the agent event's coverage is the lowest class's,
+    and the certificate tests every class against its own calibration count (Bonferroni)."""
+    from sparc.closed_loop import certify
+    from sparc.metrics import class_coverage
+
+    scenario, data = crowd
+    fitted = fit(scenario, FitConfig(train_trajectories=60, val_trajectories=20, cal_trajectories=300, horizon=4,
+                                     predictor="constant_velocity"), data=data)
+    controller = fitted.controller("agent", 0.2, FILTERS["path"])
+    sim = simulate(scenario, controller, episodes=100, seed=3)
+    s = sim.summary
+    assert s.class_pairs.shape == (100, 2) and np.array_equal(s.class_pairs.sum(axis=1), s.horizon_pairs)
+    levels = class_coverage(s)
+    assert summarise(sim).coverage_event == min(level for level, _ in levels.values())
+    counts = fitted.calibrators["agent"].counts
+    cert = certify(scenario, controller, 0.2, episodes=100, seed=3, calibration=counts)
+    assert cert.event == "agent" and set(cert.others) >= {"agent_class_1", "agent_class_2"}
+    assert cert.level == min(v["level"] for k, v in cert.others.items() if k.startswith("agent_class"))
+    assert cert.p_value == min(1.0, 2 * min(v["p_value"] for k, v in cert.others.items()
+                                              if k.startswith("agent_class")))
+    with pytest.raises(ConfigError, match="calibration must give each of the 2 history-length classes' score counts"):
+        certify(scenario, controller, 0.2, episodes=20, seed=3, calibration=[300])
+
+
+def test_a_rare_history_length_does_not_stop_recalibration_at_once():
+    """A class too rare for alpha (its radius infinite every iteration) is left out of the tolerance."""
+    from sparc.closed_loop import quantile_spread
+
+    rng = np.random.default_rng(0)
+    scores = rng.random((1000, 3))
+    scores[5:, 0] = np.nan  # class 1 in five episodes only
+    assert quantile_spread(scores, 0.1) == quantile_spread(scores[:, 1:], 0.1) < 0.05
+
+
+def test_mixing_ids_or_presence_within_an_episode_is_refused():
+    runtime = Runtime(SYSTEM, _controller("path"))
+    runtime.reset()
+    runtime.act([0.0], [[40.0, 5.0]], [5.0])
+    with pytest.raises(ConfigError, match="give observe ids exactly where the episode's acts had them; its acts had "
+                                          "none, observe got ids"):
+        runtime.observe([[40.0, 5.1]], ids=["a"])
+    runtime.reset()
+    runtime.act_batch(np.zeros((1, 1)), np.zeros((1, 2, 2)), np.full((1, 1), 5.0), present=np.ones((1, 2), bool))
+    with pytest.raises(ConfigError, match="give present at every step of an episode or at none"):
+        runtime.act_batch(np.zeros((1, 1)), np.zeros((1, 2, 2)), np.full((1, 1), 5.0))
+
+
+def test_a_non_finite_state_is_a_fault_with_no_agent_present():
+    for filt in FILTERS.values():
+        region = BoxRegion(np.full((2, 1, 2), np.nan), np.ones(2))
+        result = filt(np.array([[np.nan], [1.0]]), np.full((2, 1), 5.0), region, np.full(1, 0.1),
+                      present=np.zeros((2, 1), bool))
+        np.testing.assert_array_equal(result.fault, [True, False])
+        assert result.u[0, 0] == 0.0 and result.u[1, 0] == 5.0  # the fallback brakes; nothing else to keep out of
+
+
+def test_the_closed_world_per_agent_coverage_keeps_its_rounding():
+    """horizon_agent in a closed world: each episode's (covered / N) / steps, as before agents could come
+    and go (N = 3 rounds differently from covered / (N steps))."""
+    from sparc.metrics import EpisodeSummary, event_coverage
+
+    rng = np.random.default_rng(0)
+    k, n = 50, 3
+    steps = rng.integers(5, 20, k)
+    covered = rng.integers(0, 3 * steps + 1)
+    fields = {f: np.zeros(k, np.int64) for f in EpisodeSummary.__dataclass_fields__}
+    fields.update(horizon_steps=steps, horizon_agent_covered=covered, horizon_pairs=n * steps,
+                  class_pairs=np.zeros((k, 0), np.int64), class_covered=np.zeros((k, 0), np.int64))
+    level, _ = event_coverage(EpisodeSummary(**fields), "horizon_agent", n)
+    assert level == float(((covered / n) / steps).mean())

@@ -54,7 +54,7 @@ from sparc.conformal import ConformalCalibrator, HorizonCalibrator, conformal_ra
 from sparc.control import Controller
 from sparc.data import TrajectoryDataset, residuals
 from sparc.errors import ConfigError
-from sparc.metrics import Z95, event_coverage
+from sparc.metrics import Z95, class_coverage, event_coverage
 from sparc.prediction import Predictor
 from sparc.scenarios import Scenario
 from sparc.simulation import DEFAULT_SHARD_SIZE, simulate
@@ -162,15 +162,17 @@ def quantile_spread(scores, alpha: float, episodes: int | None = None) -> float:
     ``d = ceil(sqrt(episodes alpha (1 - alpha)) n / episodes)``.
 
     NaN scores (an episode without a pair of a class, :class:`sparc.conformal.AgentCalibrator`)
-    are left out of their column.
+    are left out of their column, and a column too short for the rank (its radius infinite
+    whatever the iteration) out of the largest.
 
     >>> round(quantile_spread(np.arange(1.0, 1001.0), 0.15), 4)
     0.0141
     """
     s = np.asarray(scores, dtype=float)
     if s.ndim == 2 and np.isnan(s).any():
-        return max((quantile_spread(c[~np.isnan(c)], alpha, episodes) for c in s.T if (~np.isnan(c)).any()),
-                   default=math.inf)
+        columns = [c[~np.isnan(c)] for c in s.T]
+        reached = [c for c in columns if len(c) and conformal_rank(len(c), alpha) <= len(c)]
+        return max((quantile_spread(c, alpha, episodes) for c in reached), default=math.inf)
     s = np.sort(s, axis=0)
     n = s.shape[0]
     k = conformal_rank(n, check_alpha(alpha))
@@ -525,12 +527,13 @@ def _checked_radius(radii: list, targets: list, alpha: float, verify) -> tuple[n
 
 
 def certify(scenario: Scenario, controller: Controller, alpha: float, *, episodes: int, seed: int,
-            calibration: int | None = None, shard_size: int = DEFAULT_SHARD_SIZE, executor=None) -> Certificate:
+            calibration=None, shard_size: int = DEFAULT_SHARD_SIZE, executor=None) -> Certificate:
     """Coverage of ``controller``'s own event (``controller.event``) on ``episodes`` fresh
     closed-loop rollouts (use a seed no calibration iteration used), with a 95 % interval;
     for multi-step regions also the per-episode (``"horizon_agent"``) and pooled
     (``"horizon_pooled"``) events; and the test of :class:`Certificate` against a correct
-    calibration on ``calibration`` episodes. The rollouts are exchangeable with deployment of
+    calibration on ``calibration`` episodes (for the ``"agent"`` event, the classes' score counts,
+    each class tested apart). The rollouts are exchangeable with deployment of
     this fixed controller, so the level is an unbiased estimate of its deployed coverage."""
     alpha = check_alpha(alpha)
     event = getattr(controller, "event", None)
@@ -550,6 +553,34 @@ def certify(scenario: Scenario, controller: Controller, alpha: float, *, episode
             if c is not None:
                 others[other] = {"level": c[0], "interval": list(c[1])}
     counted = int(np.sum((s.region_steps if event in ("episode", "step") else s.horizon_steps) > 0))
+    if event == "agent":
+        return _agent_certificate(sim, alpha, others, calibration)
     p_value, expected = certificate_p_value(event, cov[0], tuple(cov[1]), counted, alpha, calibration)
     return Certificate(event, sim.episodes, cov[0], tuple(cov[1]), 1 - alpha, float(s.mean_speed.mean()),
                        float(s.collided.mean()), others, calibration, expected, p_value)
+
+
+def _agent_certificate(sim, alpha: float, others: dict, calibration) -> Certificate:
+    """The certificate of the ``"agent"`` event: every history-length class tested apart against its
+    own calibration (``calibration``: the classes' score counts, :attr:`sparc.conformal.AgentCalibrator.counts`,
+    or None), Bonferroni over the classes (``p_value`` = the smallest class p-value times the number
+    of classes, at most 1); ``level``, ``interval`` and ``expected`` are the lowest class's,
+    ``others["agent_class_c"]`` each class's."""
+    s = sim.summary
+    levels = class_coverage(s)
+    counts = None if calibration is None else [int(n) for n in np.atleast_1d(calibration)]
+    if counts is not None and len(counts) < len(levels):
+        raise ConfigError(f"calibration must give each of the {len(levels)} history-length classes' score counts; "
+                          f"got {counts}")
+    tests = {}
+    for c, (level, interval) in levels.items():
+        episodes = int(np.sum(s.class_pairs[:, c] > 0))
+        n = None if counts is None or counts[c] == 0 else counts[c]
+        tests[c] = certificate_p_value("agent", level, tuple(interval), episodes, alpha, n)
+        others[f"agent_class_{c + 1}"] = {"level": level, "interval": list(interval), "episodes": episodes,
+                                         "calibration": n, "p_value": tests[c][0]}
+    worst = min(levels, key=lambda c: levels[c][0])
+    p_value = min(1.0, len(levels) * min(p for p, _ in tests.values()))
+    return Certificate("agent", sim.episodes, levels[worst][0], tuple(levels[worst][1]), 1 - alpha,
+                       float(s.mean_speed.mean()), float(s.collided.mean()), others,
+                       None if counts is None else counts[worst], tests[worst][1], p_value)

@@ -543,7 +543,8 @@ class AgentCalibrator:
                         weighting: str | None = None) -> AgentCalibrator:
         """A copy, scales kept, conformalized on other residuals with draws from ``seed``."""
         if weighting not in (None, "episode"):
-            raise ConfigError(f"the agent score draws one pair per episode and class; got weighting={weighting!r}")
+            raise ConfigError(f"the {self.score} score takes one score per episode (and class); got "
+                              f"weighting={weighting!r}")
         new = AgentCalibrator(self.classes, score=self.score, seed=self.seed if seed is None else seed)
         new.scales = self.scales
         return new.conformalize(residuals)

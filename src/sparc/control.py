@@ -41,12 +41,14 @@ class Observation(NamedTuple):
 class Action(NamedTuple):
     """``u: (batch, m)``; the one-step region of each agent (or None); the filter's diagnostics;
     for multi-step regions, the boxes of every agent at the next ``k`` steps (centre
-    ``(batch, N, k, 2)``, or None)."""
+    ``(batch, N, k, 2)``, or None); for per-agent regions, each agent's history-length class
+    ``(batch, N)`` (``0 .. C - 1``, -1 for an empty slot; :class:`sparc.conformal.AgentCalibrator`)."""
 
     u: np.ndarray
     region: BoxRegion | None = None
     filter: FilterResult | None = None
     horizon_region: BoxRegion | None = None
+    agent_class: np.ndarray | None = None
 
 
 class Controller(ABC):
@@ -184,4 +186,5 @@ class SPARCController(Controller):
         result = self.filter(obs.x, obs.u_ref, boxes, lead_time=np.tile(self._lead, agents),
                              present=np.repeat(present, k, axis=1))
         return Action(u=result.u, region=BoxRegion(region.centre[:, :, 0], half[:, :, 0]), filter=result,
-                      horizon_region=region)  # k = 1 too: the per-agent event is counted on it
+                      horizon_region=region,  # k = 1 too: the per-agent event is counted on it
+                      agent_class=np.where(present, classes, -1))

@@ -15,7 +15,7 @@ from sparc.errors import ConfigError, ShapeError
 if TYPE_CHECKING:
     from sparc.control import Action
 
-__all__ = ["EVENTS", "Z95", "ControllerMetrics", "clopper_pearson", "event_coverage", "summarise"]
+__all__ = ["EVENTS", "Z95", "ControllerMetrics", "class_coverage", "clopper_pearson", "event_coverage", "summarise"]
 
 #: the standard normal's 97.5 % quantile: a two-sided 95 % normal interval is ``mean +- Z95 * se``
 Z95 = 1.959964
@@ -41,7 +41,9 @@ class EpisodeSummary:
     ``horizon_covered`` those where every agent lay in its box at each of the ``k`` steps,
     ``horizon_agent_covered`` the agents that did (summed over those steps) and ``horizon_pairs``
     the ``(step, agent)`` pairs counted (``N`` per step; where agents come and go, those present at
-    the step and the next, each covered when in its boxes at every step it was still seen).
+    the step and the next, each covered when in its boxes at every step it was still seen). For
+    per-agent regions (``action.agent_class``), ``class_pairs`` and ``class_covered: (episodes, C)``
+    split those pairs by the agents' history-length class (``(episodes, 0)`` otherwise).
     """
 
     collision_step: np.ndarray
@@ -60,6 +62,8 @@ class EpisodeSummary:
     horizon_covered: np.ndarray
     horizon_agent_covered: np.ndarray
     horizon_pairs: np.ndarray
+    class_pairs: np.ndarray
+    class_covered: np.ndarray
 
     @property
     def collided(self) -> np.ndarray:
@@ -67,7 +71,10 @@ class EpisodeSummary:
 
     @staticmethod
     def concatenate(parts: list["EpisodeSummary"]) -> "EpisodeSummary":
-        return EpisodeSummary(*(np.concatenate([getattr(p, f) for p in parts])
+        """The episodes of every part (the class counts padded with zeros to the most classes seen)."""
+        classes = max(p.class_pairs.shape[1] for p in parts)
+        pad = lambda a: np.pad(a, ((0, 0), (0, classes - a.shape[1]))) if a.ndim == 2 else a  # noqa: E731
+        return EpisodeSummary(*(np.concatenate([pad(getattr(p, f)) for p in parts])
                                 for f in EpisodeSummary.__dataclass_fields__))
 
 
@@ -91,6 +98,7 @@ class EpisodeTally:
         self.speed_sum, self.area_sum, self.live_steps = zeros(float), zeros(float), zeros()
         self.horizon_steps, self.horizon_covered, self.horizon_agent_covered = (zeros() for _ in range(3))
         self.horizon_pairs = zeros()
+        self.class_pairs, self.class_covered = np.zeros((batch, 0), np.int64), np.zeros((batch, 0), np.int64)
         self._pending = []  # multi-step regions waiting for positions: [region, step made, live, rows, present]
         self._ring = None  # the last k positions, step t in slot t % k: (batch, N, k, 2)
         self._seen = None  # agents come and go: who was present at each of the last k steps, (batch, N, k)
@@ -129,7 +137,8 @@ class EpisodeTally:
                 area = np.where(present[sel], area, 0.0)
             self.area_sum[sel] += area.sum(axis=1) * live_sel
         if action.horizon_region is not None:
-            self._pending.append([action.horizon_region, t, live_sel, sel, None if present is None else present[sel]])
+            self._pending.append([action.horizon_region, t, live_sel, sel, None if present is None else present[sel],
+                                  action.agent_class])
             if self._ring is None:
                 self._ring = np.empty(live.shape + action.horizon_region.centre.shape[1:])
                 if present is not None:
@@ -139,7 +148,7 @@ class EpisodeTally:
             if self._seen is not None:
                 self._seen[:, :, t % self._ring.shape[2]] = present_next
         while self._pending and t - self._pending[0][1] + 1 == self._pending[0][0].centre.shape[2]:
-            region, made, was_live, made_sel, there = self._pending.pop(0)
+            region, made, was_live, made_sel, there, agent_class = self._pending.pop(0)
             if there is None:
                 inside_all = region.contains_ring(self._ring[made_sel], made)
                 counted = np.ones(inside_all.shape, bool)
@@ -149,6 +158,8 @@ class EpisodeTally:
             self.horizon_covered[made_sel] += np.all(inside_all, axis=1) & was_live
             self.horizon_agent_covered[made_sel] += (inside_all & counted).sum(axis=1) * was_live
             self.horizon_pairs[made_sel] += counted.sum(axis=1) * was_live
+            if agent_class is not None:
+                self._count_classes(made_sel, was_live, agent_class, counted, inside_all & counted)
         if action.filter is not None:
             bad = ~action.filter.feasible
             self.infeasible[sel] += bad & live_sel
@@ -156,13 +167,24 @@ class EpisodeTally:
             self.active[sel] += action.filter.active & live_sel
             self.infeasible_hit[at] = bad[first]
 
+    def _count_classes(self, sel, live, agent_class, counted, covered) -> None:
+        """Add each class's counted and covered pairs: ``agent_class, counted, covered: (rows, N)``."""
+        classes = int(agent_class.max(initial=-1)) + 1
+        if classes > self.class_pairs.shape[1]:
+            grow = ((0, 0), (0, classes - self.class_pairs.shape[1]))
+            self.class_pairs, self.class_covered = np.pad(self.class_pairs, grow), np.pad(self.class_covered, grow)
+        for c in range(classes):
+            of_c = (agent_class == c) & live[:, None]
+            self.class_pairs[sel, c] += (counted & of_c).sum(axis=1)
+            self.class_covered[sel, c] += (covered & of_c).sum(axis=1)
+
     def summary(self) -> EpisodeSummary:
         live = np.maximum(self.live_steps, 1)
         return EpisodeSummary(self.collision_step, self.stopped, self.covered_hit, self.infeasible_hit, self.covered,
                               self.regions, self.infeasible, self.faults, self.active, self.speed_sum / live,
                               np.where(self.regions > 0, self.area_sum / np.maximum(self.regions, 1), np.nan),
                               self.live_steps, self.horizon_steps, self.horizon_covered, self.horizon_agent_covered,
-                              self.horizon_pairs)
+                              self.horizon_pairs, self.class_pairs, self.class_covered)
 
 
 def _seen_boxes(region, ring: np.ndarray, seen: np.ndarray, made: int, there: np.ndarray):
@@ -295,7 +317,8 @@ def event_coverage(summary: EpisodeSummary, event: str, agents: int) -> tuple[fl
     steps / ``(step, agent)`` pairs (the calibration draws one per episode), with a normal
     interval over episodes; ``"horizon_pooled"`` pools the ``(step, agent)`` pairs of all
     episodes (long episodes count more; the length-weighted calibration bounds it), with a
-    ratio interval clustered by episode. ``agents``: the number ``N`` of agents.
+    ratio interval clustered by episode; ``"agent"``, the lowest of the history-length classes'
+    coverages (:func:`class_coverage`). ``agents``: the number ``N`` of agents (slots).
     """
     s = summary
     if event in ("episode", "step"):
@@ -305,8 +328,15 @@ def event_coverage(summary: EpisodeSummary, event: str, agents: int) -> tuple[fl
         if not has.any():
             return None
         return _ratio_ci(s.horizon_agent_covered[has].astype(float), s.horizon_pairs[has].astype(float))
-    elif event in ("horizon_agent", "agent"):
-        has, covered, total = s.horizon_pairs > 0, s.horizon_agent_covered, s.horizon_pairs
+    elif event == "agent":  # the worst history length's (each is calibrated apart)
+        levels = class_coverage(s)
+        return None if not levels else min(levels.values())
+    elif event == "horizon_agent":
+        has = s.horizon_pairs > 0
+        if np.array_equal(s.horizon_pairs, s.horizon_steps * agents):  # every agent at every step
+            covered, total = s.horizon_agent_covered / agents, s.horizon_steps
+        else:
+            covered, total = s.horizon_agent_covered, s.horizon_pairs
     elif event == "horizon_episode":
         has, covered, total = s.horizon_steps > 0, s.horizon_covered, s.horizon_steps
     else:
@@ -318,6 +348,18 @@ def event_coverage(summary: EpisodeSummary, event: str, agents: int) -> tuple[fl
         k = int(np.sum(covered[has] == total[has]))
         return k / n, clopper_pearson(k, n)
     return _mean_ci(covered[has] / total[has])
+
+
+def class_coverage(summary: EpisodeSummary) -> dict[int, tuple[float, tuple[float, float]]]:
+    """Coverage of the ``"agent"`` event per history-length class ``c`` (key; ``c + 1`` states seen,
+    the last class and more), with a 95 % interval: each episode's fraction of its class-``c`` pairs
+    covered, averaged over the episodes with such pairs (the calibration draws one per episode)."""
+    out = {}
+    for c in range(summary.class_pairs.shape[1]):
+        has = summary.class_pairs[:, c] > 0
+        if has.any():
+            out[c] = _mean_ci(summary.class_covered[has, c] / summary.class_pairs[has, c])
+    return out
 
 
 def summarise(result, reference_rate: float | None = None) -> ControllerMetrics:
@@ -348,7 +390,8 @@ def summarise(result, reference_rate: float | None = None) -> ControllerMetrics:
         mean_speed=float(s.mean_speed.mean()),
         mean_region_area=float(np.nanmean(s.region_area)) if has_region else None,
         coverage_horizon=float(s.horizon_covered.sum() / windows) if windows else None,
-        coverage_horizon_agent=float(s.horizon_agent_covered.sum() / s.horizon_pairs.sum()) if windows else None,
+        coverage_horizon_agent=(float(s.horizon_agent_covered.sum() / s.horizon_pairs.sum())
+                                if s.horizon_pairs.sum() else None),
         event=event, coverage_event=None if cov_event is None else cov_event[0],
         coverage_event_ci95=None if cov_event is None else cov_event[1],
     )

@@ -532,7 +532,8 @@ def recalibrate_closed_loop(fitted: FittedSPARC, scenario: Scenario, safety_filt
                          update=config.update, beta=config.beta, weighting=config.weighting, robust=config.robust,
                          draw_seed=seeds["draws"], verify_seed=seeds["verify"], executor=executor)
     if certify_result and result.radius is not None:
-        n = result.calibrator.episodes if pooled else result.calibrator.n
+        n = (result.calibrator.episodes if pooled else result.calibrator.counts if calibrator.score == "agent"
+             else result.calibrator.n)
         result.certificate = certify(scenario, make(result.radius), alpha, episodes=config.certify_trajectories,
                                      seed=seeds["certify"], calibration=n, executor=executor)
     result.seconds = time.perf_counter() - start

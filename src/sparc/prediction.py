@@ -216,7 +216,7 @@ class PerAgentPredictor:
         short = (age >= 2) & ~full
         if short.any():
             out[short] = self._still.predict_horizon(tracks[short][:, -2:].astype(np.float64))
-        out[age == 1] = 0.0
+        out[(age == 1) & ~full] = 0.0
         return out
 
     def predict_horizon(self, windows: np.ndarray) -> np.ndarray:

@@ -128,6 +128,9 @@ class Runtime:
             raise ShapeError(f"y must have shape (batch, N, 2) = ({len(x)}, {self._agents}, 2): the {self._agents} "
                              f"agents of this episode's first step, in the same order; got {y.shape} (for agents that "
                              "come and go, give act their ids, or act_batch a presence mask over fixed slots)")
+        if self.t > 0 and (present is None) != (self._age is None):
+            raise ConfigError("give present at every step of an episode or at none; this episode's first step had "
+                              f"{'none' if self._age is None else 'a presence mask'}")
         if present is not None:
             present = np.asarray(present)
             if present.shape != y.shape[:2] or present.dtype != bool:
@@ -234,8 +237,10 @@ class Runtime:
         if ids is not None or self._slots is not None:
             if self._pending is None:
                 raise IncorrectOrderError("Incorrect method order: call act before observe.")
-            if ids is None:
-                raise ConfigError("this episode's acts had ids; give observe the ids of the positions too")
+            if ids is None or self._slots is None:
+                raise ConfigError(f"give observe ids exactly where the episode's acts had them; its acts had "
+                                  f"{'ids' if self._slots is not None else 'none'}, observe got "
+                                  f"{'none' if ids is None else 'ids'}")
             ids, positions = check_agents(ids, y_next)
             slot_of = self._slots.slot_of
             y_slots = np.full((1, self._agents, 2), np.nan)

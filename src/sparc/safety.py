@@ -582,6 +582,8 @@ class SafetyFilter:
         # through b) is solved as A = 0, b = 0, u_ref = 0 and gets the fallback
         fault, u_sound = np.empty(len(x), bool), np.empty_like(u_ref)
         _sound_rows(A, b, u_ref, fault, u_sound)
+        if present is not None:  # a non-finite state is a fault even where no constraint reads it
+            fault |= ~np.isfinite(x).all(axis=1)
         agents = h.shape[1]
         if self.backend == "exact" or (self.backend == "auto" and (agents <= 1 or self.system.input_dim == 1)):
             sol = solve_cbf_qp(u_sound, A, b, lo, hi)
