@@ -10,10 +10,10 @@ the path filter on the open-loop radii, SPARC on the closed-loop radii
 (:func:`sparc.pipeline.recalibrate_closed_loop`, certified on fresh rollouts), and SPARC with constant
 velocity in place of the coupled model, and SPARC on the ``"agent_episode"`` score (every agent at
 every step of an episode, jointly). Printed per controller: collision rate with its exact 95 %
-interval, coverage of its calibrated event with its 95 % interval (``"agent"``: per episode, every
-(step, agent) pair of an agent present at the step whose next positions were seen;
-``"horizon_episode"``: episodes), the nominal level, infeasible steps, mean speed and the mean area
-of the one-step boxes.
+interval, coverage of its calibrated event with its 95 % interval (``"agent"``: the lowest history
+length's, each averaged per episode over the (step, agent) pairs of agents present at the step whose
+next positions were seen, then each history length's; ``"horizon_episode"``: episodes), the nominal
+level, infeasible steps, mean speed and the mean area of the one-step boxes of the agents present.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from sparc.closed_loop import ClosedLoopConfig
 from sparc.control import ReferenceController
-from sparc.metrics import summarise
+from sparc.metrics import class_coverage, summarise
 from sparc.models import CrowdScenario
 from sparc.pipeline import FitConfig, fit, recalibrate_closed_loop
 from sparc.safety import PathFilter
@@ -34,6 +34,13 @@ from sparc.simulation import simulate
 
 ALPHA = 0.1
 HORIZON = 10
+
+
+def _by_history_length(summary) -> dict:
+    """``{"1": [level, [low, high]], ..., "5+": ...}``: the agent event's coverage per states seen."""
+    last = summary.class_pairs.shape[1]
+    return {f"{c + 1}{'+' if c + 1 == last else ''}": [level, list(ci)]
+            for c, (level, ci) in class_coverage(summary).items()}
 
 
 def main(argv=None) -> int:
@@ -69,12 +76,14 @@ def main(argv=None) -> int:
             "agent", ALPHA, path)
     rows = {}
     for name, controller in controllers.items():
-        m = summarise(simulate(scenario, controller, episodes=episodes, seed=args.seed + 1000))
+        sim = simulate(scenario, controller, episodes=episodes, seed=args.seed + 1000)
+        m = summarise(sim)
         rows[name] = {"collision_rate": m.collision_rate, "collision_ci95": list(m.collision_ci95),
                       "coverage": m.coverage_event, "coverage_ci95": None if m.coverage_event_ci95 is None
                       else list(m.coverage_event_ci95), "nominal": None if m.alpha is None else 1 - m.alpha,
                       "infeasible_steps": m.infeasible_steps, "mean_speed": m.mean_speed,
-                      "mean_region_area_m2": m.mean_region_area, "episodes": m.episodes, "event": m.event}
+                      "mean_region_area_m2": m.mean_region_area, "episodes": m.episodes, "event": m.event,
+                      "coverage_by_history_length": _by_history_length(sim.summary)}
     print(f"CrowdScenario: {scenario.pedestrians} slots, arrivals {scenario.arrival_rate}/s, {scenario.steps} steps; "
           f"alpha {ALPHA}, k = {HORIZON}; fits {fit_seconds:.0f} s, closed-loop calibration {recal_seconds:.0f} s "
           f"({recal.iterations} iterations, converged {recal.converged}); {episodes} episodes per controller")
@@ -95,6 +104,11 @@ def main(argv=None) -> int:
         area = "" if r["mean_region_area_m2"] is None else f"{r['mean_region_area_m2']:.3f}"
         print(f"{name:46s} {100 * r['collision_rate']:6.2f} [{100 * lo:5.2f}, {100 * hi:5.2f}] {r['event'] or '':>16s} "
               f"{cov:>22s} {r['infeasible_steps']:10d} {r['mean_speed']:6.2f} {area:>8s}")
+    for name, r in rows.items():
+        if r["coverage_by_history_length"]:
+            print(f"{name}: agent coverage % by states seen: " + ", ".join(
+                f"{a}: {100 * v[0]:.2f} [{100 * v[1][0]:.2f}, {100 * v[1][1]:.2f}]"
+                for a, v in r["coverage_by_history_length"].items()))
     if args.out is not None:
         args.out.write_text(json.dumps({"scenario": scenario.to_dict(), "rows": rows, "alpha": ALPHA,
                                         "horizon": HORIZON, "recalibration": recal.to_dict()}, indent=1))
