@@ -7,9 +7,9 @@ lane) is fitted with the per-agent coupled forecaster (``FitConfig(predictor="co
 constant velocity, calibrated per history length (:class:`sparc.conformal.AgentCalibrator`, event
 ``"agent"``), and driven on the same seeds by: the reference (constant speed, no filter), SPARC with
 the path filter on the open-loop radii, SPARC on the closed-loop radii
-(:func:`sparc.pipeline.recalibrate_closed_loop`, certified on fresh rollouts), and SPARC with constant
+(:func:`sparc.pipeline.recalibrate_closed_loop`, certified on fresh rollouts), SPARC with constant
 velocity in place of the coupled model, and SPARC on the ``"agent_episode"`` score (every agent at
-every step of an episode, jointly). Printed per controller: collision rate with its exact 95 %
+every step of an episode, jointly), open and closed loop. Printed per controller: collision rate with its exact 95 %
 interval, coverage of its calibrated event with its 95 % interval (``"agent"``: the lowest history
 length's, each averaged per episode over the (step, agent) pairs of agents present at the step whose
 next positions were seen, then each history length's; ``"horizon_episode"``: episodes), the nominal
@@ -65,15 +65,18 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     recal = recalibrate_closed_loop(fits["coupled"], scenario, path, "agent", ALPHA, closed)
     recal_seconds = time.perf_counter() - start
+    recal_episode = recalibrate_closed_loop(fits["coupled"], scenario, path, "agent_episode", ALPHA, closed)
     controllers = {"reference": ReferenceController(),
                    "sparc_path coupled, open loop": fits["coupled"].controller("agent", ALPHA, path, open_loop=True),
                    "sparc_path constant velocity, open loop": fits["constant_velocity"].controller("agent", ALPHA,
                                                                                                     path),
                    "sparc_path coupled agent_episode, open loop": fits["coupled"].controller("agent_episode", ALPHA,
                                                                                              path)}
-    if recal.radius is not None:
-        controllers["sparc_path coupled, closed loop"] = fits["coupled"].with_closed_loop(recal).controller(
-            "agent", ALPHA, path)
+    for score, result in (("agent", recal), ("agent_episode", recal_episode)):
+        if result.radius is not None:
+            label = "coupled" if score == "agent" else "coupled agent_episode"
+            controllers[f"sparc_path {label}, closed loop"] = fits["coupled"].with_closed_loop(result).controller(
+                score, ALPHA, path)
     rows = {}
     for name, controller in controllers.items():
         sim = simulate(scenario, controller, episodes=episodes, seed=args.seed + 1000)
@@ -91,10 +94,12 @@ def main(argv=None) -> int:
     print(f"coupled open-loop radius (m/s) at j = 1 per history length: {radius[:, 0].round(3).tolist()}")
     if recal.radius is not None:
         print(f"closed-loop radius at j = 1: {recal.radius[:, 0].round(3).tolist()}")
-    if recal.certificate is not None:
-        c = recal.certificate
-        print(f"certificate ({c.event}, {c.episodes} fresh episodes): {100 * c.level:.2f} % "
-              f"[{100 * c.interval[0]:.2f}, {100 * c.interval[1]:.2f}], holds {c.holds}")
+    for result in (recal, recal_episode):
+        if result.certificate is not None:
+            c = result.certificate
+            print(f"certificate ({c.event}, {c.episodes} fresh episodes, {result.iterations} iterations): "
+                  f"{100 * c.level:.2f} % [{100 * c.interval[0]:.2f}, {100 * c.interval[1]:.2f}], p = {c.p_value:.3f}, "
+                  f"holds {c.holds}")
     print(f"{'controller':46s} {'collisions %':>22s} {'event':>16s} {'coverage %':>22s} {'infeasible':>10s} "
           f"{'speed':>6s} {'area m2':>8s}")
     for name, r in rows.items():
@@ -111,7 +116,8 @@ def main(argv=None) -> int:
                 for a, v in r["coverage_by_history_length"].items()))
     if args.out is not None:
         args.out.write_text(json.dumps({"scenario": scenario.to_dict(), "rows": rows, "alpha": ALPHA,
-                                        "horizon": HORIZON, "recalibration": recal.to_dict()}, indent=1))
+                                        "horizon": HORIZON, "recalibration": recal.to_dict(),
+                                        "recalibration_agent_episode": recal_episode.to_dict()}, indent=1))
     return 0
 
 

@@ -383,3 +383,28 @@ def test_check_predictor_takes_the_users_windows_and_agents():
     check_predictor(_Constant(), windows=np.zeros((4, 2, 6)))
     with pytest.raises(ShapeError, match=re.escape("windows must have shape (any, 2, 6); got (4, 3, 6)")):
         check_predictor(_Constant(), windows=np.zeros((4, 3, 6)))
+
+
+def test_check_predictor_checks_per_agent_predictors():
+    """A per-agent predictor passes with any ages; one that forecasts empty slots, or reads another
+    slot's history, is refused naming what failed."""
+    from sparc.coupled import CoupledPredictor
+    from sparc.prediction import ConstantVelocity, PerAgentPredictor
+
+    check_predictor(PerAgentPredictor(ConstantVelocity(3, 0.1)), agents=4)
+    check_predictor(PerAgentPredictor(CoupledPredictor(history=4, horizon=2, dt=0.1)), agents=3)
+
+    class FillsEmpty(PerAgentPredictor):
+        def predict_agents(self, windows, age):
+            return np.nan_to_num(super().predict_agents(windows, age))
+
+    with pytest.raises(ConformanceError, match=r"must be NaN exactly for empty slots \(age 0\); at batch row"):
+        check_predictor(FillsEmpty(ConstantVelocity(3, 0.1)), agents=4)
+
+    class ReadsItsNeighbour(PerAgentPredictor):
+        def predict_agents(self, windows, age):
+            out = super().predict_agents(windows, age)
+            return out + np.roll(np.nan_to_num(out), 1, axis=1)
+
+    with pytest.raises(ConformanceError, match="with the agents permuted disagrees with the same agents in their"):
+        check_predictor(ReadsItsNeighbour(ConstantVelocity(3, 0.1)), agents=4)

@@ -252,7 +252,10 @@ def check_predictor(predictor, *, agents: int = 1, features: int | None = None, 
     * deterministic: the same windows give the same predictions;
     * row by row: predicting a part of the batch gives that part of the batch's predictions;
     * a multi-step predictor (with a ``horizon`` k, see :class:`sparc.prediction.HorizonPredictor`):
-      ``predict_horizon(windows): (batch, N, k, 2)``, finite, its first step ``predict(windows)``.
+      ``predict_horizon(windows): (batch, N, k, 2)``, finite, its first step ``predict(windows)``;
+    * a per-agent predictor (``per_agent``, :class:`sparc.prediction.PerAgentPredictor`), at ages
+      ``0 .. H + 1`` drawn per slot: ``predict_agents(windows, age): (batch, N, k, 2)``, NaN exactly
+      for the empty slots (age 0); permuting the agents permutes the forecasts.
     """
     label = type(predictor).__name__
     _require(predictor, label, ("history", "predict"), "see sparc.prediction.Predictor")
@@ -281,3 +284,26 @@ def check_predictor(predictor, *, agents: int = 1, features: int | None = None, 
     name = f"{label}.predict_horizon(windows)"
     ahead = _evaluate(name, predictor.predict_horizon, (windows,), "(batch, N, k, 2)", (b, agents, k, 2))
     _agree(f"{label}.predict(windows)", out, ahead[:, :, 0], "the first step of predict_horizon(windows)")
+    if getattr(predictor, "per_agent", False):
+        _check_per_agent(predictor, label, windows, agents, k, seed)
+
+
+def _check_per_agent(predictor, label: str, windows: np.ndarray, agents: int, k: int, seed: int) -> None:
+    """The per-agent items of :func:`check_predictor`."""
+    rng = np.random.default_rng(seed + 1)
+    b, h = windows.shape[:2]
+    age = rng.integers(0, h + 2, (b, agents))
+    name = f"{label}.predict_agents(windows, age)"
+    out = np.asarray(_call(name, predictor.predict_agents, windows, age), dtype=float)
+    if out.shape != (b, agents, k, 2):
+        raise ShapeError(f"{name} must have shape (batch, N, k, 2) = {(b, agents, k, 2)}; got {out.shape}")
+    empty = ~np.isfinite(out).all(axis=(2, 3))
+    if not np.array_equal(empty, age == 0):
+        row, slot = np.argwhere(empty != (age == 0))[0]
+        raise ConformanceError(f"{name} must be NaN exactly for empty slots (age 0); at batch row {row}, slot {slot} "
+                               f"(age {age[row, slot]}) it is {'not finite' if empty[row, slot] else 'finite'}")
+    order = rng.permutation(agents)
+    columns = np.concatenate([np.arange(4), 4 + (2 * order[:, None] + np.arange(2)).ravel()])
+    permuted = np.asarray(predictor.predict_agents(windows[:, :, columns], age[:, order]), dtype=float)
+    _agree(f"{name} with the agents permuted", np.nan_to_num(permuted), np.nan_to_num(out[:, order]),
+           "the same agents in their first order")
