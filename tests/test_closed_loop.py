@@ -86,6 +86,17 @@ def test_the_secant_update_finds_the_fixed_point_whichever_way_t_slopes(slope):
         assert not damped.converged and damped.radius is None
 
 
+def test_the_secant_update_never_proposes_a_negative_radius():
+    """T(R) = max(0, 0.99 R - 0.48): nearly parallel to R, so the secant line's root lies far below 0
+    (the crowd benchmark's agent_episode closed loop proposed -27 m/s so); the proposal is half the
+    radius instead, and every radius tried is >= 0."""
+    f = lambda r: max(0.0, 0.99 * r - 0.48)  # noqa: E731
+    out = iterate(_calibrator(3.0), ALPHA, _map(f), tol=1e-6, max_iterations=6)
+    assert all(np.all(np.asarray(r) >= 0) for r in out.radii)
+    np.testing.assert_allclose([r[0] for r in out.radii], [3.0, 2.745, 1.3725, 0.68625, 0.343125, 0.1715625])
+    assert not out.converged and np.all(out.radius == out.radii[-1])  # the smallest with T(R) <= R
+
+
 def test_without_convergence_an_increasing_map_gives_no_radius_that_was_not_checked():
     """T(R) = 0.5 + 0.8 R from 1, two plain steps: 1 -> 1.3 -> 1.54, every iterate too small.
     The old rule (the larger of the last radius and its image, 1.54) is not conservative here:

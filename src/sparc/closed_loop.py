@@ -416,7 +416,8 @@ def recalibrate(scenario: Scenario, predictor: Predictor, calibrator: ConformalC
 def _secant(radii: list, targets: list, beta: float) -> np.ndarray:
     """The next radius of the ``"secant"`` update (module docstring), per coordinate: the root of
     the line through the last two ``(R, g = T(R) - R)``, at most ``10 |g|`` away, inside the
-    bracket of every iterate's side; the damped step where the slope is unknown."""
+    bracket of every iterate's side; the damped step where the slope is unknown; half the radius
+    where the root lies below 0 (no radius is negative)."""
     r, t = np.asarray(radii[-1], dtype=float), np.asarray(targets[-1], dtype=float)
     g = t - r
     step = beta * g
@@ -434,7 +435,8 @@ def _secant(radii: list, targets: list, beta: float) -> np.ndarray:
     large = np.where(ts <= rs, rs, np.inf).min(axis=0)  # the smallest seen that is large enough
     bracket = np.isfinite(small) & np.isfinite(large) & (small < large)
     outside = bracket & ~((proposal > small) & (proposal < large))
-    return np.where(outside, 0.5 * (small + large), proposal)
+    proposal = np.where(outside, 0.5 * (small + large), proposal)
+    return np.where(proposal < 0, 0.5 * r, proposal)  # T(R) >= 0: a root below 0 is an overshoot
 
 
 def iterate(calibrator: ConformalCalibrator, alpha: float, evaluate: Callable[[np.ndarray], ConformalCalibrator], *,
