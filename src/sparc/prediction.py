@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from sparc._compiled import kernel
-from sparc._validation import check_positive_int
+from sparc._validation import check_positive, check_positive_int
 from sparc.errors import ConfigTypeError, ShapeError
 
 __all__ = ["joint_state", "history_windows", "HistoryBuffer", "Predictor", "HorizonPredictor", "AgentModelForecast",
@@ -156,8 +156,6 @@ class ConstantVelocity:
     history = 2
 
     def __init__(self, horizon: int, dt: float):
-        from sparc._validation import check_positive
-
         self.horizon, self.dt = check_positive_int(horizon, "horizon"), check_positive(dt, "dt")
 
     def predict_horizon(self, history: np.ndarray, vehicles: np.ndarray | None = None) -> np.ndarray:
@@ -186,7 +184,7 @@ class PerAgentPredictor:
     def __init__(self, model: AgentModelForecast):
         if not isinstance(model, AgentModelForecast):
             raise ConfigTypeError(f"model must forecast one agent at a time (history, horizon, dt and "
-                             f"predict_horizon(history, vehicles)); got {type(model).__name__}")
+                                  f"predict_horizon(history, vehicles)); got {type(model).__name__}")
         self.model = model
         self.history, self.horizon, self.dt = model.history, model.horizon, model.dt
         self._still = ConstantVelocity(model.horizon, model.dt)

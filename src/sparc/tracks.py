@@ -71,9 +71,6 @@ class AgentSlots:
         self.capacity = max(self.capacity, int(slots.max()) + 1 if len(slots) else 0)
         return slots
 
-    def reset(self) -> None:
-        self.slot_of, self.capacity = {}, 0
-
 
 def advance_ages(age: np.ndarray | None, present: np.ndarray) -> np.ndarray:
     """States seen by each slot's agent after a step: ``age + 1`` where present, 0 where empty
