@@ -36,9 +36,10 @@ ALPHA = 0.1
 HORIZON = 10
 
 
-def _by_history_length(summary) -> dict:
-    """``{"1": [level, [low, high]], ..., "5+": ...}``: the agent event's coverage per states seen."""
-    last = summary.class_pairs.shape[1]
+def _by_history_length(summary, controller) -> dict:
+    """``{"1": [level, [low, high]], ..., "5+": ...}``: the agent event's coverage per states seen
+    (the controller's classes; empty for one without per-agent regions)."""
+    last = controller.radius.shape[0] if getattr(controller, "per_agent", False) else 0
     return {f"{c + 1}{'+' if c + 1 == last else ''}": [level, list(ci)]
             for c, (level, ci) in class_coverage(summary).items()}
 
@@ -86,7 +87,7 @@ def main(argv=None) -> int:
                       else list(m.coverage_event_ci95), "nominal": None if m.alpha is None else 1 - m.alpha,
                       "infeasible_steps": m.infeasible_steps, "mean_speed": m.mean_speed,
                       "mean_region_area_m2": m.mean_region_area, "episodes": m.episodes, "event": m.event,
-                      "coverage_by_history_length": _by_history_length(sim.summary)}
+                      "coverage_by_history_length": _by_history_length(sim.summary, controller)}
     print(f"CrowdScenario: {scenario.pedestrians} slots, arrivals {scenario.arrival_rate}/s, {scenario.steps} steps; "
           f"alpha {ALPHA}, k = {HORIZON}; fits {fit_seconds:.0f} s, closed-loop calibration {recal_seconds:.0f} s "
           f"({recal.iterations} iterations, converged {recal.converged}); {episodes} episodes per controller")

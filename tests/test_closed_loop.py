@@ -86,15 +86,21 @@ def test_the_secant_update_finds_the_fixed_point_whichever_way_t_slopes(slope):
         assert not damped.converged and damped.radius is None
 
 
-def test_the_secant_update_never_proposes_a_negative_radius():
-    """T(R) = max(0, 0.99 R - 0.48): nearly parallel to R, so the secant line's root lies far below 0
-    (the crowd benchmark's agent_episode closed loop proposed -27 m/s so); the proposal is half the
-    radius instead, and every radius tried is >= 0."""
+def test_the_secant_update_never_proposes_a_negative_radius_or_one_known_too_small():
+    """Where the secant line's root lies below 0 (T(R) = max(0, 0.99 R - 0.48), nearly parallel to R,
+    every radius too large) the proposal is the damped step from R; where it lies at or below a radius
+    already seen too small (g = T(R) - R rising with R up to 2, then falling: the root at 2.55 lies
+    above, the secant through the first two points points below 0), the damped step from that radius.
+    Before this the crowd benchmark's agent_episode closed loop went to -27 m/s, then halved its way
+    below radii known too small and never reached its fixed point."""
     f = lambda r: max(0.0, 0.99 * r - 0.48)  # noqa: E731
-    out = iterate(_calibrator(3.0), ALPHA, _map(f), tol=1e-6, max_iterations=6)
-    assert all(np.all(np.asarray(r) >= 0) for r in out.radii)
-    np.testing.assert_allclose([r[0] for r in out.radii], [3.0, 2.745, 1.3725, 0.68625, 0.343125, 0.1715625])
-    assert not out.converged and np.all(out.radius == out.radii[-1])  # the smallest with T(R) <= R
+    out = iterate(_calibrator(3.0), ALPHA, _map(f), tol=1e-6, max_iterations=4)
+    np.testing.assert_allclose([r[0] for r in out.radii], [3.0, 2.745, 2.491275, 2.238818625])  # damped steps
+    g = lambda r: r + 0.5 + 0.3 * min(r, 2.0) - 2.0 * max(r - 2.0, 0.0)  # noqa: E731
+    out = iterate(_calibrator(0.5), ALPHA, _map(g), tol=1e-6, max_iterations=12)
+    assert out.radii[2][0] == pytest.approx(0.825 + 0.5 * (g(0.825) - 0.825))  # from 0.825, not below it
+    assert out.converged
+    np.testing.assert_allclose(out.radius, [2.55, 2.55], rtol=1e-6)
 
 
 def test_without_convergence_an_increasing_map_gives_no_radius_that_was_not_checked():

@@ -285,6 +285,9 @@ def check_predictor(predictor, *, agents: int = 1, features: int | None = None, 
     ahead = _evaluate(name, predictor.predict_horizon, (windows,), "(batch, N, k, 2)", (b, agents, k, 2))
     _agree(f"{label}.predict(windows)", out, ahead[:, :, 0], "the first step of predict_horizon(windows)")
     if getattr(predictor, "per_agent", False):
+        if windows.shape[2] != 4 + 2 * agents:
+            raise ShapeError(f"{label} is a per-agent predictor: its windows are the joint ones, 4 + 2N = "
+                             f"{4 + 2 * agents} features for N = {agents}; got {windows.shape[2]}")
         _check_per_agent(predictor, label, windows, agents, k, seed)
 
 

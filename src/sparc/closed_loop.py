@@ -416,8 +416,10 @@ def recalibrate(scenario: Scenario, predictor: Predictor, calibrator: ConformalC
 def _secant(radii: list, targets: list, beta: float) -> np.ndarray:
     """The next radius of the ``"secant"`` update (module docstring), per coordinate: the root of
     the line through the last two ``(R, g = T(R) - R)``, at most ``10 |g|`` away, inside the
-    bracket of every iterate's side; the damped step where the slope is unknown; half the radius
-    where the root lies below 0 (no radius is negative)."""
+    bracket of every iterate's side; the damped step where the slope is unknown. A proposal at
+    or below the largest radius seen too small (``T(R) > R``) is the damped step from that radius
+    instead, one below 0 (every radius seen large enough) the damped step from ``R``: neither is
+    ever negative or known too small."""
     r, t = np.asarray(radii[-1], dtype=float), np.asarray(targets[-1], dtype=float)
     g = t - r
     step = beta * g
@@ -431,12 +433,17 @@ def _secant(radii: list, targets: list, beta: float) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         proposal = r + step
     rs, ts = np.asarray(radii, dtype=float), np.asarray(targets, dtype=float)
-    small = np.where(ts > rs, rs, -np.inf).max(axis=0)  # the largest radius seen that is too small
+    too_small = np.where(ts > rs, rs, -np.inf)
+    small = too_small.max(axis=0)  # the largest radius seen that is too small
     large = np.where(ts <= rs, rs, np.inf).min(axis=0)  # the smallest seen that is large enough
     bracket = np.isfinite(small) & np.isfinite(large) & (small < large)
     outside = bracket & ~((proposal > small) & (proposal < large))
     proposal = np.where(outside, 0.5 * (small + large), proposal)
-    return np.where(proposal < 0, 0.5 * r, proposal)  # T(R) >= 0: a root below 0 is an overshoot
+    t_small = np.take_along_axis(ts, np.argmax(too_small, axis=0)[None], axis=0)[0]  # T at that radius
+    with np.errstate(invalid="ignore"):
+        low = np.isfinite(small) & (proposal <= small)
+        proposal = np.where(low, small + beta * (t_small - small), proposal)
+        return np.where(proposal < 0, r + beta * g, proposal)
 
 
 def iterate(calibrator: ConformalCalibrator, alpha: float, evaluate: Callable[[np.ndarray], ConformalCalibrator], *,
@@ -571,7 +578,7 @@ def _agent_certificate(sim, alpha: float, others: dict, calibration) -> Certific
     s = sim.summary
     levels = class_coverage(s)
     counts = None if calibration is None else [int(n) for n in np.atleast_1d(calibration)]
-    if counts is not None and len(counts) < len(levels):
+    if counts is not None and len(counts) <= max(levels):
         raise ConfigError(f"calibration must give each of the {len(levels)} history-length classes' score counts; "
                           f"got {counts}")
     tests = {}

@@ -207,7 +207,7 @@ class OpenLoopMonitor(Controller):
 
     def act(self, obs):
         action = self.inner.act(obs)
-        return Action(u=obs.u_ref, region=action.region, horizon_region=action.horizon_region)
+        return action._replace(u=obs.u_ref, filter=None)  # its regions (and agents' classes), no filter
 
     def observe(self, obs, action, y_next):
         self.inner.observe(obs, action, y_next)

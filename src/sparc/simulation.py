@@ -217,7 +217,7 @@ def _shard_task(scenario, controller, seq, size, keep):
     return _run_shard(scenario, controller, seq, size, keep)
 
 
-SHARD_VERSION = 5  # 5: EpisodeSummary.horizon_pairs
+SHARD_VERSION = 6  # 5: EpisodeSummary.horizon_pairs; 6: class_pairs, class_covered
 
 
 class ShardStore:
