@@ -39,7 +39,7 @@ import numpy as np
 
 from sparc._validation import as_array, check_alpha, check_choice
 from sparc.conformal import draw_windows, window_scores
-from sparc.control import Action, Controller
+from sparc.control import Controller
 from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
 __all__ = ["BETTINGS", "EPISODE_STATISTICS", "ConformalTestMartingale", "OpenLoopMonitor", "episode_scores",
