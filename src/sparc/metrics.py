@@ -99,7 +99,7 @@ class EpisodeTally:
         self.horizon_steps, self.horizon_covered, self.horizon_agent_covered = (zeros() for _ in range(3))
         self.horizon_pairs = zeros()
         self.class_pairs, self.class_covered = np.zeros((batch, 0), np.int64), np.zeros((batch, 0), np.int64)
-        self._pending = []  # multi-step regions waiting for positions: [region, step made, live, rows, present]
+        self._pending = []  # regions waiting for positions: [region, step made, live, rows, present, classes]
         self._ring = None  # the last k positions, step t in slot t % k: (batch, N, k, 2)
         self._seen = None  # agents come and go: who was present at each of the last k steps, (batch, N, k)
 
