@@ -579,8 +579,8 @@ def _agent_certificate(sim, alpha: float, others: dict, calibration) -> Certific
     levels = class_coverage(s)
     counts = None if calibration is None else [int(n) for n in np.atleast_1d(calibration)]
     if counts is not None and len(counts) <= max(levels):
-        raise ConfigError(f"calibration must give each of the {len(levels)} history-length classes' score counts; "
-                          f"got {counts}")
+        raise ConfigError(f"calibration must give each of the {max(levels) + 1} history-length classes' score "
+                          f"counts; got {counts}")
     tests = {}
     for c, (level, interval) in levels.items():
         episodes = int(np.sum(s.class_pairs[:, c] > 0))

@@ -21,6 +21,7 @@ from sparc.control import ReferenceController
 from sparc.errors import ConfigError, FileFormatError
 from sparc.scenarios import Scenario
 from sparc.simulation import Trajectories, simulate
+from sparc.tracks import advance_ages
 
 __all__ = ["TrajectoryDataset", "agent_ages", "agent_residuals", "agent_samples", "collect", "residuals"]
 
@@ -162,9 +163,8 @@ def agent_ages(agent_position: np.ndarray) -> np.ndarray:
     holds one agent (:meth:`sparc.scenarios.Scenario.turnover`)."""
     present = np.isfinite(agent_position).all(axis=3)
     age = np.zeros(present.shape, np.int64)
-    age[:, 0] = present[:, 0]
-    for t in range(1, present.shape[1]):
-        age[:, t] = np.where(present[:, t], age[:, t - 1] + 1, 0)
+    for t in range(present.shape[1]):
+        age[:, t] = advance_ages(age[:, t - 1] if t else None, present[:, t])
     return age
 
 

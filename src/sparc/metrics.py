@@ -11,6 +11,7 @@ from scipy.stats import binomtest
 
 from sparc._compiled import kernel
 from sparc.errors import ConfigError, ShapeError
+from sparc.regions import BoxRegion
 
 if TYPE_CHECKING:
     from sparc.control import Action
@@ -194,11 +195,13 @@ def _seen_boxes(region, ring: np.ndarray, seen: np.ndarray, made: int, there: np
     agent present at ``made`` (``there``) counts if still seen at the next step; it is covered if it
     lay in every box ``j`` up to the first step it was not seen (it left: a later one in its slot
     is another agent), an agent not counted vacuously."""
-    k = region.centre.shape[2]
+    batch, agents, k = region.centre.shape[:3]
     order = (made + np.arange(k)) % k
     points, alive = ring[:, :, order], np.cumprod(seen[:, :, order], axis=2).astype(bool) & there[:, :, None]
+    flat = (batch, agents * k, 2)  # one box per (agent, step), as BoxRegion.contains takes them
     half = np.broadcast_to(region.half_width, region.centre.shape)
-    inside = np.all((points >= region.centre - half) & (points <= region.centre + half), axis=3)
+    boxes = BoxRegion(region.centre.reshape(flat), half.reshape(flat))
+    inside = boxes.contains(points.reshape(flat)).reshape(batch, agents, k)
     return np.all(inside | ~alive, axis=2), alive[:, :, 0]
 
 
