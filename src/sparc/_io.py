@@ -269,8 +269,8 @@ def describe(obj, _path: tuple = ()):
 
     >>> from sparc.models.vehicles import RoadVehicle1D
     >>> describe(RoadVehicle1D(speed_max=10.0))  # doctest: +NORMALIZE_WHITESPACE
-    {'class': 'sparc.models.vehicles.RoadVehicle1D', 'lane_y': 12.5, 'speed_min': 0.0, 'speed_max': 10.0,
-     'state_dim': 1}
+    {'class': 'sparc.models.vehicles.RoadVehicle1D', 'speed_min': 0.0, 'speed_max': 10.0, 'state_dim': 1,
+     'lane_y': 12.5}
     """
     if obj is None or isinstance(obj, (bool, int, float, str)):
         return obj

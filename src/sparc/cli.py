@@ -58,11 +58,14 @@ _CONFIG_KEYS = {"seed": "fit.seed", "episodes": "episodes", "train_trajectories"
                 "epochs": "fit.train.epochs", "horizon": "fit.horizon", "open_loop_episodes": "open_loop_episodes"}
 
 
-def _shared(p: argparse.ArgumentParser, *names: str, out: str | None) -> argparse.ArgumentParser:
-    """Add the shared options ``names`` (:data:`_SHARED`) and ``--out`` (default ``out``; None: the sweep's)."""
+def _shared(p: argparse.ArgumentParser, *names: str, out: str | None | bool) -> argparse.ArgumentParser:
+    """Add the shared options ``names`` (:data:`_SHARED`) and ``--out`` (default ``out``; None: the
+    sweep's; False: none, the command declares its own)."""
     for name in names:
         flag, keywords = _SHARED[name]
         p.add_argument(flag, **keywords)
+    if out is False:
+        return p
     if out is None:
         p.add_argument("--out", type=Path, help="output directory (default: sweep-results/<sweep file stem>)")
     else:
@@ -183,6 +186,45 @@ def _parser() -> argparse.ArgumentParser:
     authors.add_argument("--controllers", help="comma-separated controller families (default: "
                          "reference,vanilla,cbf:paper,path:horizon_agent,path:none; see sparc.studies.paper."
                          "CONTROLLER_FAMILIES)")
+
+    p = sub.add_parser("fit", help="fit SPARC on recordings: the per-agent predictor, its gates and calibration",
+                       description="Train the per-agent forecaster (the coupled model with its vehicle-free "
+                                   "fallback, or constant velocity) on recorded clips, stop early and choose the "
+                                   "gates on held-out clips, calibrate the per-agent multi-step regions on others, "
+                                   "and write one checksummed fit.")
+    p.add_argument("--data", nargs="+", required=True, help="recordings FORMAT:PATH (FORMAT: citr, dut, ethucy)")
+    p.add_argument("--out", type=Path, required=True, help="the fit to write (FILE.sparc)")
+    p.add_argument("--predictor", choices=("coupled", "constant_velocity"), default="coupled",
+                   help="per-agent forecaster (default coupled)")
+    p.add_argument("--history", type=int, default=8, help="history length H in steps (default 8)")
+    p.add_argument("--horizon-s", type=float, default=2.0, help="look-ahead of the regions in s (default 2.0)")
+    p.add_argument("--dt", type=float, help="time step in s (default: 0.1 citr/dut, 0.4 ethucy)")
+    p.add_argument("--test-fraction", type=float, default=0.0,
+                   help="clips held out for `sparc shadow`, never fitted on (default 0)")
+    p.add_argument("--vehicle-clips", action="store_true", help="only clips with a vehicle file")
+    p.add_argument("--epochs", type=int, help="most training epochs of the coupled model (early stopping)")
+    _shared(p, "seed", "threads", "quiet", out=False)
+    p.set_defaults(handler="sparc.cli:_fit_recorded")
+
+    p = sub.add_parser("shadow", help="replay recordings with a fit deployed: regions, coverage, safe speeds",
+                       description="Replay recorded clips with SPARC in shadow mode: each recorded vehicle in turn "
+                                   "is the ego along its own path (a virtual ego on a line where there is none); "
+                                   "write OUT/summary.json and a figure.")
+    p.add_argument("--fitted", type=Path, required=True, help="a fit written by `sparc fit` (FILE.sparc)")
+    p.add_argument("--data", nargs="+", required=True, help="recordings FORMAT:PATH; clips the fit saw are left out")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--alpha", type=float, default=0.1, help="miscoverage of the deployed regions (default 0.1)")
+    p.add_argument("--score", default="agent", help="the fit's calibration to deploy (default agent)")
+    p.add_argument("--d-safe", type=float, default=1.0, help="distance kept from every region, m (default 1.0)")
+    p.add_argument("--speed", type=float, default=3.0, help="the virtual ego's speed, m/s (default 3.0)")
+    p.add_argument("--speed-max", type=float, help="highest speed the filter may answer, m/s (default: 1.5 times "
+                                                   "the ego's highest recorded speed)")
+    p.add_argument("--line", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"),
+                   help="the virtual ego's line, m (default: along x through the pedestrians' centre)")
+    p.add_argument("--vehicle-clips", action="store_true", help="only clips with a vehicle file")
+    p.add_argument("--include-seen", action="store_true", help="replay clips the fit was made on too")
+    _shared(p, "threads", "quiet", out=False)
+    p.set_defaults(handler="sparc.cli:_shadow")
 
     p = sub.add_parser("sweep", help="run a grid of studies from a TOML sweep file, locally or on Dask")
     p.add_argument("config", type=Path, help="sweep file (TOML; see docs/sweeps.md)")
@@ -396,14 +438,39 @@ def check_args(args: argparse.Namespace) -> None:
         given = "without --scenario" if args.scenario is None else f"with --scenario {args.scenario}"
         raise ConfigError(f"--pedestrian-model applies to --scenario authors; got --pedestrian-model "
                           f"{args.pedestrian_model} {given}")
+    if args.command in ("fit", "shadow"):
+        _recording_checks(args)
     if args.command == "sweep":
         from sparc.studies.sweep import out_dir
 
         _check_out(out_dir(args))
-    elif getattr(args, "out", None) is not None:
+    elif getattr(args, "out", None) is not None and args.command != "fit":  # fit's --out is a file
         _check_out(args.out)
     if args.command == "sweep" and args.scheduler is not None:  # last: the only check that waits
         _check_scheduler(args.scheduler)
+
+
+def _recording_checks(args) -> None:
+    """``sparc fit`` / ``sparc shadow``: every ``--data`` names a known format and an existing
+    folder; the fit's file can be written; lengths and speeds are positive."""
+    from sparc._validation import check_positive
+    from sparc.recorded import parse_source
+
+    for item in args.data:
+        fmt, path = parse_source(item)
+        if not path.is_dir():
+            raise FileNotFoundError(f"--data {item!r}: {fmt} folder not found: {str(path)!r}")
+    if args.command == "fit":
+        check_positive(args.horizon_s, "--horizon-s")
+        if not 0 <= args.test_fraction < 1:
+            raise ConfigError(f"--test-fraction must be in [0, 1); got {args.test_fraction:g}")
+        if args.out.is_dir():
+            raise ConfigError(f"--out must be the fit's file (FILE.sparc); got {str(args.out)!r}, a directory")
+        _check_out(args.out.parent, "--out's folder")
+    else:
+        for dest in ("d_safe", "speed", "speed_max"):
+            if getattr(args, dest) is not None:
+                check_positive(getattr(args, dest), _option(dest), allow_zero=dest == "d_safe")
 
 
 def _pedestrians(args) -> int:
@@ -431,6 +498,83 @@ def _authors(args) -> int:
                                                             collection_profile=args.collection_profile, executor=ex))
     if not args.quiet:
         print((args.out / f"{experiments.authors_prefix(args.pedestrian_model)}_table.md").read_text())
+    return 0
+
+
+def _recordings(args):
+    """The pooled recordings of ``--data`` at ``dt`` (the fit's, or ``--dt``, or the first format's default)."""
+    from sparc.recorded import load_recorded, parse_source, pool
+
+    sources = [parse_source(d) for d in args.data]
+    dt = getattr(args, "dt", None) or (0.4 if sources[0][0] == "ethucy" else 0.1)
+    parts = []
+    for fmt, path in sources:
+        data = load_recorded(path, fmt, dt=dt, max_gap=dt)
+        if args.vehicle_clips and fmt != "ethucy":
+            data = data.select([c.name for c in data.clips if c.has_vehicle])
+        parts.append(data)
+    return pool(parts)
+
+
+def _fit_recorded(args) -> int:
+    from sparc.execution import set_threads
+    from sparc.pipeline import FitConfig, fit
+    from sparc.recorded import fit_splits
+
+    set_threads(args.threads)
+    data = _recordings(args)
+    horizon = round(args.horizon_s / data.dt)
+    if horizon < 1 or abs(horizon * data.dt - args.horizon_s) > 1e-9:
+        raise ConfigError(f"--horizon-s must be a whole number (>= 1) of steps of dt={data.dt:g} s; got "
+                          f"{args.horizon_s:g}")
+    coupled = {} if args.epochs is None else {"max_epochs": args.epochs}
+    config = FitConfig(predictor=args.predictor, history=args.history, horizon=horizon, seed=args.seed,
+                       coupled=coupled)
+    splits = fit_splits(data, test=args.test_fraction, seed=args.seed)
+    fitted = fit(None, config, data=splits, progress=not args.quiet)
+    fitted.save(args.out)
+    if not args.quiet:
+        clips = splits["train"].scenario["recording"]["clips"]
+        print(f"fit written to {args.out}: {args.predictor}, H = {args.history}, k = {horizon} steps of "
+              f"{data.dt:g} s; clips " + ", ".join(f"{k} {len(v)}" for k, v in clips.items()))
+    return 0
+
+
+def _shadow(args) -> int:
+    import json
+
+    from sparc.execution import set_threads
+    from sparc.pipeline import FittedSPARC
+    from sparc.recorded import clip_digest
+    from sparc.shadow import ShadowConfig, shadow, write
+
+    set_threads(args.threads)
+    fitted = FittedSPARC.load(args.fitted)
+    args.dt = fitted.dt
+    data = _recordings(args)
+    recording = fitted.scenario.get("recording", {})
+    seen = {(name, recording["content"][name]) for split, clips in recording.get("clips", {}).items()
+            if split != "test" for name in clips}
+    if seen and not args.include_seen:  # a clip is the fit's where its name and its files' bytes are
+        unseen = [c.name for c in data.clips if (c.name, clip_digest(c)) not in seen]
+        if not unseen:
+            raise ConfigError(f"every clip of --data was fitted on ({len(data.clips)} clips); give clips the fit did "
+                              "not see (`sparc fit --test-fraction`), or pass --include-seen")
+        data = data.select(unseen)
+    config = ShadowConfig(alpha=args.alpha, score=args.score, d_safe=args.d_safe, speed=args.speed,
+                          speed_max=args.speed_max, line=None if args.line is None else tuple(args.line))
+    result = shadow(fitted, data, config, progress=not args.quiet)
+    write(result, args.out)
+    if result.agent_steps["judged"].any():
+        from sparc.studies.plotting import plot_shadow_clip
+
+        plot_shadow_clip(result, data, args.out / "shadow.png")
+    if not args.quiet:
+        summary = result.summary()
+        keys = ("clips", "agent_steps", "agents", "max_agents", "coverage", "coverage_ci", "nominal", "aci",
+                "region_area_m2", "interventions", "infeasible", "latency_ms")
+        print(json.dumps({k: summary[k] for k in keys}, indent=1))
+        print(f"results written to {args.out}/")
     return 0
 
 

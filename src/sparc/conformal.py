@@ -30,6 +30,7 @@ from sparc.regions import BoxRegion, horizon_boxes
 
 __all__ = [
     "AgentCalibrator",
+    "aci_misses_stream",
     "AgentResiduals",
     "RANK_TOLERANCE",
     "SCORES",
@@ -598,3 +599,49 @@ def calibrator_from_dict(state: dict) -> ConformalCalibrator:
             return cls.from_dict(state)
     known = ConformalCalibrator.SCORES + HorizonCalibrator.SCORES + AgentCalibrator.SCORES
     raise ConfigError(f"unknown calibrator score {state.get('score')!r}; choose one of {', '.join(map(repr, known))}")
+
+
+def aci_misses_stream(scores: np.ndarray, times: np.ndarray, streams: np.ndarray, cal_scores: np.ndarray,
+                      alpha: float, gamma: float, delay: int) -> np.ndarray:
+    """Adaptive conformal inference with one state per *stream* (a clip: all its tracks, in time order).
+
+    ``scores: (S,)`` test scores made at integer grid times ``times: (S,)`` in streams ``streams: (S,)``.
+    Within a stream, every prediction at time ``t`` uses the level
+    ``alpha_t = alpha + gamma sum_{u <= t} (alpha - mean_{s: t_s + delay = u} err_s)``, one update per
+    time ``u`` at which outcomes become known (the positions ``delay`` steps after ``t_s``; the
+    mean keeps the step size of several pedestrians at once that of one track), the
+    quantile of ``cal_scores`` at rank ``ceil((n + 1)(1 - alpha_t))`` (whole plane above ``n``, empty
+    below 1) and ``err = score > q``. Returns the miss indicators ``(S,)``. Unlike :func:`sparc.studies.real.aci_misses`
+    a new track starts from the state its clip has reached, not from ``alpha``.
+    """
+    scores, times = np.asarray(scores, dtype=float), np.asarray(times)
+    sorted_cal = np.sort(np.asarray(cal_scores, dtype=float))
+    n = len(sorted_cal)
+    err = np.zeros(len(scores), dtype=bool)
+    _, stream_id = np.unique(np.asarray(streams), return_inverse=True)
+    for sid in range(int(stream_id.max()) + 1 if len(scores) else 0):
+        rows = np.flatnonzero(stream_id == sid)
+        rows = rows[np.argsort(times[rows], kind="stable")]
+        t = times[rows]
+        known = t + delay  # when each outcome is known
+        by_known = np.argsort(known, kind="stable")
+        credit, pointer = 0.0, 0
+        for a, b in zip(*_runs(t)):
+            first = pointer
+            while pointer < len(rows) and known[by_known[pointer]] <= t[a]:
+                pointer += 1
+            if pointer > first:  # one update per time, by the mean error of the outcomes now known
+                credit += alpha - float(np.mean(err[rows[by_known[first:pointer]]]))
+            rank = math.ceil((n + 1) * (1 - (alpha + gamma * credit)) - 1e-12)
+            q = math.inf if rank > n else (-math.inf if rank < 1 else sorted_cal[rank - 1])
+            err[rows[a:b]] = scores[rows[a:b]] > q
+    return err
+
+
+def _runs(sorted_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Starts and ends of the runs of equal values in a sorted array."""
+    starts = np.flatnonzero(np.r_[True, sorted_values[1:] != sorted_values[:-1]])
+    return starts, np.r_[starts[1:], len(sorted_values)]
+
+
+# ---------------------------------------------------------------------------------------------- folds

@@ -365,7 +365,12 @@ def fit_gated(train: tuple, val: tuple, *, dt: float, config: CoupledConfig = Co
     """The coupled model with its vehicle-free fallback: both trained on ``train = (history, vehicles,
     targets)`` with early stopping on ``val`` (held-out trajectories), the fallback distances
     ``d_star_j`` chosen on ``val`` (:meth:`CoupledPredictor.choose_gate`). Returns the gated model
-    and the two fits' reports with the gate choice."""
+    and the two fits' reports with the gate choice. Where no training sample has a vehicle
+    present (ETH/UCY, a recording without one), the vehicle-free model alone: a coupled model
+    trained on none would meet a vehicle with untrained weights."""
+    if not np.isfinite(np.asarray(train[1], dtype=float)).all(axis=-1).any():
+        free, free_report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=False))
+        return free, {"vehicle_free": free_report.to_dict(), "gate": None}
     free, free_report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=False))
     model, report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=True))
     choice = model.choose_gate(*val, fallback=free)

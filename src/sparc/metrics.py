@@ -16,7 +16,8 @@ from sparc.regions import BoxRegion
 if TYPE_CHECKING:
     from sparc.control import Action
 
-__all__ = ["EVENTS", "Z95", "ControllerMetrics", "class_coverage", "clopper_pearson", "event_coverage", "summarise"]
+__all__ = ["EVENTS", "Z95", "ControllerMetrics", "class_coverage", "clopper_pearson", "clustered_interval",
+           "event_coverage", "summarise"]
 
 #: the standard normal's 97.5 % quantile: a two-sided 95 % normal interval is ``mean +- Z95 * se``
 Z95 = 1.959964
@@ -291,6 +292,27 @@ class ControllerMetrics:
             if d[name] is not None:
                 d[name] = list(d[name])
         return d
+
+
+def clustered_interval(values, clusters, level_z: float = Z95) -> tuple[float, float, float]:
+    """Mean of ``values: (n,)`` (e.g. 0/1 coverage) and its cluster-robust interval over ``clusters: (n,)``.
+
+    ``p = sum(v) / n``, ``Var = C / (C - 1) sum_c (y_c - p n_c)^2 / n^2`` with ``y_c`` the sum and
+    ``n_c`` the count of cluster ``c``; returns ``(p, max(0, p - z sd), min(1, p + z sd))``; with one
+    cluster the interval is ``(0, 1)``.
+    """
+    values = np.asarray(values, dtype=float)
+    _, inverse = np.unique(np.asarray(clusters), return_inverse=True)
+    n, c = len(values), int(inverse.max()) + 1 if len(values) else 0
+    if n == 0:
+        raise ConfigError("clustered_interval needs at least one value; got 0")
+    p = float(values.mean())
+    if c < 2:
+        return p, 0.0, 1.0
+    y = np.bincount(inverse, weights=values, minlength=c)
+    m = np.bincount(inverse, minlength=c)
+    sd = math.sqrt(c / (c - 1) * float(np.sum((y - p * m) ** 2))) / n
+    return p, max(0.0, p - level_z * sd), min(1.0, p + level_z * sd)
 
 
 def _mean_ci(values: np.ndarray, z: float = Z95) -> tuple[float, tuple[float, float]]:

@@ -86,6 +86,8 @@ FITTED_VERSION = 4  # 4: per-agent predictors (FitConfig.predictor) and the "age
 #: agent) event; :class:`sparc.conformal.HorizonCalibrator` ``weighting="length"``)
 POOLED = "horizon_pooled"
 STAGES = ("collect", "split", "train", "evaluate", "calibrate")
+#: a fit's splits of whole trajectories (:attr:`FitConfig.sizes`)
+SPLITS = ("train", "val", "cal")
 #: :attr:`FitConfig.predictor`'s choices
 PREDICTORS = ("mlp", "coupled", "constant_velocity")
 
@@ -354,10 +356,20 @@ def collect_data(scenario: Scenario, config: FitConfig, *, collection: Scenario 
 
 
 def collect_splits(scenario: Scenario | None, config: FitConfig, *, collection: Scenario | None = None,
-                   data: TrajectoryDataset | None = None, executor=None,
+                   data: TrajectoryDataset | dict | None = None, executor=None,
                    progress: bool = False) -> dict[str, TrajectoryDataset]:
     """``config``'s training, validation and calibration sets of whole trajectories, split by
-    trajectory (seed: :func:`stage_seeds`) from ``data``, by default :func:`collect_data`'s."""
+    trajectory (seed: :func:`stage_seeds`) from ``data``, by default :func:`collect_data`'s; or
+    ``data`` already split, ``{"train", "val", "cal"}`` (recordings split by clip,
+    :func:`sparc.recorded.fit_splits`), as given."""
+    if isinstance(data, dict):
+        if set(data) != set(SPLITS) or not all(isinstance(v, TrajectoryDataset) for v in data.values()):
+            raise ConfigError(f"data split in advance must map {', '.join(SPLITS)} to TrajectoryDatasets; got "
+                              f"{ {k: type(v).__name__ for k, v in data.items()} }")
+        dts = {k: v.dt for k, v in data.items()}
+        if len(set(dts.values())) > 1:
+            raise ConfigError(f"the splits' dt must agree; got {dts}")
+        return {k: data[k] for k in SPLITS}
     if data is None:
         data = collect_data(scenario, config, collection=collection, executor=executor, progress=progress)
     return data.split(config.sizes, seed=stage_seeds(config.seed)["split"])
@@ -406,7 +418,8 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
     The data are rolled out in ``collection`` (default ``scenario``; e.g. reference speeds drawn
     for data, a fixed one for deployment) under the reference control, or given as ``data``
     (whole trajectories of ``scenario``; ``scenario=None`` for data SPARC did not simulate, e.g. a
-    third-party simulator's rollouts: the fit is then described by ``data.scenario``). Every
+    third-party simulator's rollouts or recordings: the fit is then described by ``data.scenario``),
+    or as ``data = {"train", "val", "cal"}`` already split (recordings, by clip). Every
     random stage draws from :func:`stage_seeds` of ``config.seed``. Every ``(score, alpha,
     safety_filter, closed_loop_config)`` of ``deploy`` is then calibrated in closed loop in
     ``scenario`` (:func:`recalibrate_closed_loop`) and added to the fit (:meth:`FittedSPARC.with_closed_loop`).
@@ -454,7 +467,8 @@ def fit(scenario: Scenario | None, config: FitConfig = FitConfig(), *, collectio
         calibrators = calibrate(predictor, parts["train"], parts["cal"], horizon=config.horizon,
                                 seed=seeds["calibrate"])
     timings["calibrate"] = time.perf_counter() - start
-    fitted = FittedSPARC(predictor, calibrators, data.scenario if scenario is None else scenario.to_dict(), config,
+    described = parts["train"].scenario if scenario is None else scenario.to_dict()
+    fitted = FittedSPARC(predictor, calibrators, described, config,
                          dt, None if collection is None else collection.to_dict(), training, timings)
     for score, alpha, safety_filter, closed_loop in deploy:
         fitted = fitted.with_closed_loop(recalibrate_closed_loop(fitted, scenario, safety_filter, score, alpha,

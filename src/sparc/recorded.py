@@ -37,6 +37,8 @@ conflicting duplicates and malformed or partial files raise :class:`FileFormatEr
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import math
 import re
 import warnings
@@ -53,7 +55,7 @@ from sparc.prediction import history_windows, joint_state
 __all__ = ["CITR_FPS", "DUT_FPS", "ETHUCY_FPS", "FORMAT_FPS", "FPS_TOLERANCE", "ETHUCY_SCENES", "CITR_PED_HEADER",
            "CITR_VEH_HEADER", "Track", "Clip", "RecordedData", "Samples", "resample", "read_citr_csv",
            "read_ethucy_txt", "load_citr", "load_ethucy_file", "load_ethucy_scene", "load_recorded",
-           "split_by_clip"]
+           "parse_source", "pool", "split_by_clip", "clip_digest", "track_dataset", "fit_splits"]
 
 CITR_FPS = 29.97
 DUT_FPS = 23.976
@@ -597,3 +599,114 @@ def split_by_clip(data: RecordedData, fractions: dict[str, float], *, seed: int 
         raise ConfigError(f"splits {empty} would receive no clip: {len(data.clips)} clips are too few for fractions "
                           f"{dict(fractions)}; each split needs about fraction * clips >= 1")
     return {n: data.select(chosen[n]) for n in names}
+
+
+# ------------------------------------------------------------------------------ sources and pooling
+
+def parse_source(text: str, default_format: str | None = None) -> tuple[str, Path]:
+    """``"FORMAT:PATH"`` (or ``PATH`` with ``default_format``) -> ``(format, path)``; an unknown or
+    missing format is refused naming the choices."""
+    head, sep, tail = str(text).partition(":")
+    if sep and head in FORMAT_FPS:
+        return head, Path(tail)
+    if default_format is None:
+        raise ConfigError(f"data {text!r} names no format; write FORMAT:PATH with FORMAT one of "
+                          f"{', '.join(FORMAT_FPS)}")
+    if default_format not in FORMAT_FPS:
+        raise ConfigError(f"unknown format {default_format!r}; choose one of {', '.join(map(repr, FORMAT_FPS))}")
+    return default_format, Path(text)
+
+
+def pool(parts) -> RecordedData:
+    """Several data sets at one ``dt`` as one: clips in order; with more than one, every clip's name
+    and group prefixed by its format (``citr:vci_front_01``), so names from two sets never meet."""
+    parts = list(parts)
+    if not parts:
+        raise ConfigError("pool needs at least one data set; got none")
+    dts = {d.dt for d in parts}
+    if len(dts) > 1:
+        raise ConfigError(f"data sets to pool must share dt; got {sorted(dts)}")
+    if len(parts) == 1:
+        return parts[0]
+    clips = tuple(dataclasses.replace(c, name=f"{d.format}:{c.name}", group=f"{d.format}/{c.group}",
+                                      tracks=tuple(dataclasses.replace(tr, clip=f"{d.format}:{c.name}")
+                                                   for tr in c.tracks))
+                  for d in parts for c in d.clips)
+    names = [c.name for c in clips]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"clips {twice} appear in more than one data set; give each recording once")
+    return RecordedData("+".join(d.format for d in parts), parts[0].dt, clips)
+
+
+# ------------------------------------------------------------------------------ recordings for a fit
+
+def track_dataset(data: RecordedData, scenario: dict):
+    """Every pedestrian track piece as one episode of one agent (:class:`sparc.data.TrajectoryDataset`).
+
+    The system is the nearest present vehicle (:attr:`Track.vehicle_position`, its recorded
+    velocity; NaN where none is present, so a per-agent forecaster uses its vehicle-free model
+    there), the control its recorded speed; episode ``i`` holds track ``i``'s ``T_i`` states, NaN
+    beyond them, and ``length = T_i - 1``. Splitting episodes splits tracks: split the clips first
+    (:func:`fit_splits`). ``scenario``: the description the fit records (:func:`fit_splits`'s).
+    """
+    from sparc.data import TrajectoryDataset
+    from sparc.simulation import Trajectories
+
+    tracks = data.tracks
+    if not tracks:
+        raise ConfigError(f"no pedestrian track in the clips {[c.name for c in data.clips]}")
+    steps = max(len(tr) for tr in tracks) - 1
+    k = len(tracks)
+    vehicle_position, vehicle_velocity = np.full((k, steps + 1, 2), np.nan), np.full((k, steps + 1, 2), np.nan)
+    agent_position, control = np.full((k, steps + 1, 1, 2), np.nan), np.full((k, max(steps, 1), 1), np.nan)
+    length = np.zeros(k, np.int64)
+    for i, tr in enumerate(tracks):
+        n, seen = len(tr), tr.vehicle_present
+        near = tr._nearest()
+        vehicle_position[i, :n] = np.where(seen[:, None], near[:, 0:2], np.nan)
+        vehicle_velocity[i, :n] = np.where(seen[:, None], near[:, 2:4], np.nan)
+        control[i, :n - 1, 0] = np.where(seen[:-1], near[:-1, 5], np.nan)
+        agent_position[i, :n, 0] = tr.position
+        length[i] = n - 1
+    empty = np.full((k, max(steps, 1), 1, 2), np.nan)
+    if steps == 0:  # every track of one state: one step of nothing
+        vehicle_position, vehicle_velocity, agent_position = (np.concatenate([a, a], axis=1) for a in
+                                                              (vehicle_position, vehicle_velocity, agent_position))
+        agent_position[:, 1] = np.nan
+    return TrajectoryDataset(Trajectories(vehicle_position, vehicle_velocity, agent_position, control, empty,
+                                          empty.copy(), length), data.dt, scenario, {"recorded": data.format})
+
+
+def clip_digest(clip: Clip) -> str:
+    """SHA-256 over the clip's files (names and bytes): the recording a fit was made from."""
+    h = hashlib.sha256()
+    for name in clip.files:
+        h.update(Path(name).name.encode() + b"\0" + Path(name).read_bytes())
+    return h.hexdigest()
+
+
+def fit_splits(data: RecordedData, fractions: dict[str, float] | None = None, *, test: float = 0.0,
+               seed: int = 0) -> dict:
+    r"""``{"train", "val", "cal"}`` :func:`track_dataset`\ s of disjoint clips (:func:`split_by_clip`,
+    default fractions 0.6, 0.2, 0.2), for :func:`sparc.pipeline.fit`: training, the validation
+    clips that stop training and choose the gates, and the calibration clips. ``test``: the
+    fraction of clips held out first (none of their frames is fitted on; :mod:`sparc.shadow`
+    replays them). Each split records the same description: the format, ``dt``, every split's
+    clips (``test`` included) and each clip's :func:`clip_digest`."""
+    fractions = {"train": 0.6, "val": 0.2, "cal": 0.2} if fractions is None else dict(fractions)
+    if set(fractions) != {"train", "val", "cal"}:
+        raise ConfigError(f"fractions must name train, val and cal; got {sorted(fractions)}")
+    if not 0 <= test < 1:
+        raise ConfigError(f"test must be a fraction of the clips in [0, 1); got {test!r}")
+    content = {c.name: clip_digest(c) for c in data.clips}  # every clip's, the held-out ones too
+    held = {"test": ()}
+    if test > 0:
+        first = split_by_clip(data, {"fit": 1 - test, "test": test}, seed=seed)
+        data, held = first["fit"], {"test": first["test"].clips}
+    parts = split_by_clip(data, fractions, seed=seed)
+    clips = {name: [c.name for c in part.clips] for name, part in parts.items()}
+    clips["test"] = [c.name for c in held["test"]]
+    scenario = {"recording": {"format": data.format, "dt": data.dt, "split_seed": seed, "clips": clips,
+                              "content": content}}
+    return {name: track_dataset(part, scenario) for name, part in parts.items()}

@@ -50,7 +50,7 @@ class StepInfo(NamedTuple):
     ``u_ref`` (``active``), found an admissible input (``feasible``; False: the fallback control was
     applied and the guarantee is void at this step) and saw a non-finite input (``fault``);
     ``action`` is the controller's whole answer (batch 1, agents in slots). With ``ids``, the
-    rows are the agents given, in their order."""
+    rows are the agents given, in their order, and ``slots`` their slots in ``action``'s arrays."""
 
     lower: np.ndarray | None
     upper: np.ndarray | None
@@ -60,6 +60,7 @@ class StepInfo(NamedTuple):
     fault: bool
     action: Action
     ids: list | None = None
+    slots: np.ndarray | None = None
 
 
 class Runtime:
@@ -165,9 +166,11 @@ class Runtime:
             raise ConfigError(f"rows must be increasing episode indices in [0, {batch}); got {rows!r}")
         return rows
 
-    def observe_batch(self, y_next: np.ndarray) -> None:
+    def observe_batch(self, y_next: np.ndarray, applied: np.ndarray | None = None) -> None:
         """The agents' positions ``y_next: (batch, N, 2)`` after the last :meth:`act_batch` (the
-        shape of its ``y``)."""
+        shape of its ``y``); ``applied: (batch, m)``, the control the system actually ran (default
+        the one act returned; a replay of a recording, :mod:`sparc.shadow`, gives the recorded
+        one), which sets the vehicle velocity of the next joint state."""
         if self._pending is None:
             raise IncorrectOrderError("Incorrect method order: call act before observe.")
         obs, action, rows = self._pending
@@ -175,8 +178,15 @@ class Runtime:
         if np.shape(y_next) != expected:
             raise ShapeError(f"y_next must have the shape (batch, N, 2) = {expected} of the last act's agents; got "
                              f"{np.shape(y_next)}")
+        if applied is not None:
+            applied = self.system.check_input(np.asarray(applied, float), "applied")
+            if applied.shape != self._u_prev.shape:
+                raise ShapeError(f"applied must have the shape (batch, m) = {self._u_prev.shape} of the last act's "
+                                 f"control; got {applied.shape}")
         self.controller.observe(obs, action, y_next if rows is None else y_next[rows])
         self._pending = None
+        if applied is not None:
+            self._u_prev = applied
 
     def act(self, x, y, u_ref, *, ids=None) -> tuple[np.ndarray, StepInfo]:
         """One robot: ``x: (n,)``, ``y: (N, 2)``, ``u_ref: (m,)`` -> ``u: (m,)`` and :class:`StepInfo`.
@@ -228,12 +238,14 @@ class Runtime:
             active=bool(result is not None and result.active[0]),
             feasible=bool(result is None or result.feasible[0]),
             fault=bool(result is not None and result.fault[0]),
-            action=action, ids=ids)
+            action=action, ids=ids, slots=None if ids is None else np.asarray(slots))
 
-    def observe(self, y_next, *, ids=None) -> None:
+    def observe(self, y_next, *, ids=None, applied=None) -> None:
         """One robot: the agents' positions ``y_next: (N, 2)`` after the last :meth:`act`, finite;
         with ``ids`` (the episode's acts had ids), those of any agents seen now: an agent of the last
-        act not among them has left (NaN to the controller), one new since is seen at the next act."""
+        act not among them has left (NaN to the controller), one new since is seen at the next act.
+        ``applied: (m,)``: the control actually run, if not act's (:meth:`observe_batch`)."""
+        applied = None if applied is None else np.asarray(applied, float)[None]
         if ids is not None or self._slots is not None:
             if self._pending is None:
                 raise IncorrectOrderError("Incorrect method order: call act before observe.")
@@ -246,7 +258,7 @@ class Runtime:
             y_slots = np.full((1, self._agents, 2), np.nan)
             seen = [i for i, agent in enumerate(ids) if agent in slot_of]
             y_slots[0, [slot_of[ids[i]] for i in seen]] = positions[seen]
-            self.observe_batch(y_slots)
+            self.observe_batch(y_slots, applied)
             return
         y_next = np.asarray(y_next, float)
         if self._pending is not None and y_next.shape != self._pending[0].y.shape[1:]:
@@ -256,4 +268,4 @@ class Runtime:
             bad = np.flatnonzero(~np.isfinite(y_next).all(axis=-1)) if y_next.ndim == 2 else []
             raise ConfigError(f"y_next must be finite (the agents' observed positions); got non-finite positions for "
                               f"agents {list(map(int, bad))}")
-        self.observe_batch(y_next[None])
+        self.observe_batch(y_next[None], applied)

@@ -24,10 +24,11 @@ from sparc._numerics import clip, norm2d
 from sparc._validation import check_bounds, check_choice, check_positive, check_positive_int
 from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 from sparc.regions import BoxRegion, box_distance
+from sparc.routes import Route
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["BarrierValue", "region_barrier", "QPSolution", "verified", "solve_cbf_qp", "solve_qp_daqp", "SafetyFilter",
-           "FilterResult", "PathFilter", "excluded_interval", "closest_allowed"]
+           "FilterResult", "PathFilter", "excluded_interval", "closest_allowed", "route_intervals"]
 
 
 class BarrierValue(NamedTuple):
@@ -917,6 +918,96 @@ def _path_filter(p, v0, v1, tau, centre, half, present, d_safe, u_ref, lower, up
         u[b], feasible[b] = _checked(ub, ok, h_out[b], centre[b], d_safe, fallback[b])
 
 
+#: how far (in units of ``1 + max(|u_min|, |u_max|)``) a route segment's excluded interval is carried past
+#: an interior joint, so that intervals of consecutive segments excluding the joint overlap (open
+#: intervals meeting at a point would admit it)
+ROUTE_JOINT_OVERLAP = 1e-9
+
+
+def route_intervals(route: Route, s, tau, centre, half_width, d, lower: float, upper: float, present=None):
+    """The open intervals of ``u`` for which ``route(s + u tau_k)`` is closer than ``d`` to box ``k``.
+
+    ``s: (batch,)`` arc lengths, ``tau: (K,)`` lead times, ``centre: (batch, K, 2)``,
+    ``half_width`` broadcasting to it, ``d: (batch,)`` margins, ``present: (batch, K)``. Box
+    ``k`` can be met anywhere on the reach ``[s + lower tau_k, s + upper tau_k]``; on route
+    segment ``i`` (arc ``[a_i, a_{i+1}]``, start ``P_i``, direction ``e_i``) the point met is
+    ``q + u w``, ``q = P_i + (s - a_i) e_i``, ``w = tau_k e_i``, for ``u`` in ``[(a_i - s) /
+    tau_k, (a_{i+1} - s) / tau_k]``: :func:`excluded_interval` of that line cut to that range
+    (the end segments uncut beyond the route's ends; at an interior joint carried
+    :data:`ROUTE_JOINT_OVERLAP` past it, a conservative sliver). Returns ``lo, hi: (batch, J)``,
+    ``J`` the most (box, segment) pairs of a row, ``lo = hi = inf`` for an empty or padding entry.
+    """
+    s, tau = np.asarray(s, dtype=float), np.asarray(tau, dtype=float)
+    centre = np.asarray(centre, dtype=float)
+    half = np.broadcast_to(np.asarray(half_width, dtype=float), centre.shape)
+    batch, boxes = centre.shape[:2]
+    present = np.ones((batch, boxes), bool) if present is None else present
+    row, box = np.nonzero(present)
+    reach_lo, reach_hi = s[row] + lower * tau[box], s[row] + upper * tau[box]
+    first, last = route.segment(reach_lo), route.segment(reach_hi)
+    count = last - first + 1
+    start = np.cumsum(count) - count
+    pair = np.repeat(np.arange(len(row)), count)
+    seg = first[pair] + np.arange(int(count.sum())) - start[pair]
+    row, box = row[pair], box[pair]
+    e, a = route.direction[seg], route.arc[seg]
+    q = route.points[seg] + (s[row] - a)[:, None] * e
+    w = tau[box, None] * e
+    lo, hi = excluded_interval(q, w, centre[row, box], half[row, box], np.asarray(d, dtype=float)[row])
+    slack = ROUTE_JOINT_OVERLAP * (1.0 + max(abs(lower), abs(upper)))
+    cut_lo = np.where(seg > 0, (a - s[row]) / tau[box] - slack, -np.inf)
+    cut_hi = np.where(seg < route.segments - 1, (route.arc[seg + 1] - s[row]) / tau[box] + slack, np.inf)
+    lo, hi = np.maximum(lo, cut_lo), np.minimum(hi, cut_hi)
+    empty = ~(lo < hi)
+    lo[empty], hi[empty] = np.inf, np.inf
+    per_row = np.bincount(row, minlength=batch)
+    out_lo = np.full((batch, max(int(per_row.max(initial=0)), 1)), np.inf)
+    out_hi = out_lo.copy()
+    order = np.argsort(row, kind="stable")
+    column = np.arange(len(row)) - np.repeat(np.cumsum(per_row) - per_row, per_row)
+    out_lo[row[order], column], out_hi[row[order], column] = lo[order], hi[order]
+    return out_lo, out_hi
+
+
+def _route_filter(route, s, tau, centre, half, present, d_safe, u_ref, lower, upper, fallback, bisections, fault):
+    """:class:`PathFilter` along a route (its docstring, :func:`route_intervals`), batched:
+    ``(u, feasible, h)``; the largest margin by bisection where ``d_safe`` admits no input, the
+    ``fallback`` where even margin 0 admits none, and every answer checked as :func:`_checked` does."""
+    batch = len(s)
+    live = present & ~fault[:, None]
+    bad_centre = (live & ~np.isfinite(centre).all(axis=2)).any(axis=1)
+    fault |= bad_centre
+    live &= ~fault[:, None]
+
+    def solve(d):
+        lo, hi = route_intervals(route, s, tau, np.where(live[..., None], centre, 0.0), half, d, lower, upper, live)
+        return closest_allowed(u_ref, lower, upper, lo, hi)
+
+    u, feasible = solve(np.full(batch, d_safe))
+    stuck = ~feasible & ~fault
+    if stuck.any():  # the largest margin in [0, d_safe] that admits an input
+        below, above = np.zeros(batch), np.full(batch, d_safe)
+        best, found = solve(below)
+        u = np.where(stuck, np.where(found, best, fallback), u)
+        for _ in range(bisections):
+            mid = 0.5 * (below + above)
+            cand, found = solve(mid)
+            take = stuck & found
+            u = np.where(take, cand, u)
+            below, above = np.where(take, mid, below), np.where(stuck & ~found, mid, above)
+    point = route.position(s[:, None] + u[:, None] * tau[None, :])  # (batch, K, 2)
+    with np.errstate(invalid="ignore"):  # absent and faulty boxes: their NaN is not read
+        distance = BoxRegion(np.where(live[..., None], centre, 0.0), half).distance(point)[0]
+    h = np.where(present, distance - d_safe, np.inf)
+    top = np.max(np.where(live, np.abs(centre).max(axis=2), 0.0), axis=1, initial=0.0)
+    clear = np.all(h >= 0.0, axis=1) | np.all(h >= -FEASIBILITY_TOLERANCE * (1.0 + d_safe + top)[:, None], axis=1)
+    u = np.where(feasible & ~clear, fallback, u)
+    feasible = feasible & clear & ~fault
+    u = np.where(fault, fallback, u)
+    h[fault] = np.nan
+    return u, feasible, h
+
+
 @dataclass(frozen=True, kw_only=True)
 class PathFilter:
     """Keeps the vehicle's path with its input held ``d_safe`` away from each region at the time it holds its agent.
@@ -937,7 +1028,12 @@ class PathFilter:
     fallback control. Compiled (numba), one episode at a time.
 
     The path is exact for vehicles whose planar velocity is constant under a held input (the
-    road vehicle); for others it extrapolates the present velocity along a straight line. The
+    road vehicle) and for a vehicle along a polyline route (a system with a ``route``,
+    :class:`sparc.routes.Route`, whose state is the arc length ``s``, as
+    :class:`sparc.routes.RouteVehicle1D`): box ``k`` is then met at ``route(s + u tau_k)``, and
+    each route segment the reach ``[s + u_min tau_k, s + u_max tau_k]`` meets excludes one open
+    interval of ``u`` (:func:`route_intervals`). For others it extrapolates the present velocity
+    along a straight line. The
     input must set that velocity (a speed): a system whose input does not enter the position's
     derivative, ``position_jacobian(x) @ g(x) = 0`` (an acceleration, as a double integrator's,
     whose path under a held input is a parabola), is refused at construction
@@ -977,15 +1073,21 @@ class PathFilter:
         if nan_half.any():
             fault |= (np.broadcast_to(nan_half, centre.shape).any(axis=2) & present).any(axis=1)
         sound = np.where(fault[:, None], 0.0, x)
+        fallback = _fallback(self.system, x)[:, 0]
+        ur = np.where(fault, 0.0, u_ref[:, 0])
+        route = getattr(self.system, "route", None)
+        if isinstance(route, Route):
+            u, feasible, h = _route_filter(route, sound[:, 0], lead_time, centre, half, present, float(self.d_safe), ur,
+                                           lower, upper, fallback, self.bisections, fault)
+            return FilterResult(u=u[:, None], h=h, active=~feasible | _changed(u, ur, lower, upper),
+                                feasible=feasible, fault=fault)
         position = np.asarray(self.system.position(sound), dtype=float)
         v0, v_one = (np.asarray(self.system.velocity(sound, np.full((len(x), 1), u)), dtype=float) for u in (0.0, 1.0))
         if not position.shape == v0.shape == v_one.shape == (len(x), 2):
             raise ShapeError(f"{type(self.system).__name__}.position(x) and velocity(x, u) must give (batch, 2) = "
                              f"({len(x)}, 2); got {position.shape}, and {v0.shape} and {v_one.shape} at u = 0 and 1")
         v1 = v_one - v0
-        fallback = _fallback(self.system, x)[:, 0]
         u, h, feasible = np.empty(len(x)), np.empty(centre.shape[:2]), np.empty(len(x), bool)
-        ur = np.where(fault, 0.0, u_ref[:, 0])
         _path_filter(position, v0, v1, lead_time, centre, half, present, float(self.d_safe), ur, lower, upper,
                      fallback, self.bisections, fault, u, feasible, h)
         return FilterResult(u=u[:, None], h=h, active=~feasible | _changed(u, ur, lower, upper), feasible=feasible,

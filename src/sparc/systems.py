@@ -7,13 +7,14 @@ what the barrier keeps away from the uncontrollable agents, and how that point m
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 
 import numpy as np
 
 from sparc._validation import as_array, check_positive_int
 from sparc.errors import ConfigError, ConfigTypeError, ShapeError
 
-__all__ = ["ControlAffineSystem", "FunctionalSystem"]
+__all__ = ["ControlAffineSystem", "AlongPath1D", "FunctionalSystem"]
 
 
 class ControlAffineSystem(ABC):
@@ -90,6 +91,47 @@ class ControlAffineSystem(ABC):
 
 
 _PROBE_BATCH = 3
+
+
+@dataclass(frozen=True, kw_only=True)
+class AlongPath1D(ControlAffineSystem):
+    """A point moving along a path at its input speed: state ``x = (s,)``, the distance along it
+    (m), ``x_dot = u`` (``f = 0``, ``g = 1``), ``u`` in ``[speed_min, speed_max]`` m/s; braking is
+    the lowest speed. Subclasses give the path: ``position``, ``position_jacobian``, ``velocity``
+    (:class:`sparc.models.RoadVehicle1D`, a straight lane; :class:`sparc.routes.RouteVehicle1D`, a polyline)."""
+
+    speed_min: float = 0.0
+    speed_max: float = 15.0
+    state_dim: int = 1
+
+    def __post_init__(self):
+        if not self.speed_min < self.speed_max:
+            raise ConfigError(
+                f"speed_min must be < speed_max; got speed_min={self.speed_min}, speed_max={self.speed_max}")
+
+    @property
+    def u_min(self) -> np.ndarray:
+        return np.array([self.speed_min])
+
+    @property
+    def u_max(self) -> np.ndarray:
+        return np.array([self.speed_max])
+
+    def f(self, x):
+        return np.zeros_like(x)
+
+    def g(self, x):
+        return np.ones((x.shape[0], 1, 1))
+
+    def fallback_control(self, x):
+        """Brake: the lowest admissible speed."""
+        return np.full((len(x), 1), self.speed_min)
+
+    def step(self, x, u, dt):
+        """Exact: ``s + dt * u``."""
+        if u.shape != x.shape:
+            raise ShapeError(f"u must have shape {x.shape}; got {u.shape}")
+        return x + dt * u
 
 
 class FunctionalSystem(ControlAffineSystem):

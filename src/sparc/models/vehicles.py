@@ -6,14 +6,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sparc.errors import ConfigError, ShapeError
-from sparc.systems import ControlAffineSystem
+from sparc.errors import ConfigError
+from sparc.systems import AlongPath1D, ControlAffineSystem
 
 __all__ = ['RoadVehicle1D', 'DoubleIntegrator2D']
 
 
 @dataclass(frozen=True, kw_only=True)
-class RoadVehicle1D(ControlAffineSystem):
+class RoadVehicle1D(AlongPath1D):
     """The paper's vehicle: a point driving along a straight lane, ``x_dot = u``.
 
     State ``x = (s,)``, the distance along the road (m); input ``u`` the speed (m/s) in
@@ -21,28 +21,6 @@ class RoadVehicle1D(ControlAffineSystem):
     """
 
     lane_y: float = 12.5
-    speed_min: float = 0.0
-    speed_max: float = 15.0
-    state_dim: int = 1
-
-    def __post_init__(self):
-        if not self.speed_min < self.speed_max:
-            raise ConfigError(
-                f"speed_min must be < speed_max; got speed_min={self.speed_min}, speed_max={self.speed_max}")
-
-    @property
-    def u_min(self) -> np.ndarray:
-        return np.array([self.speed_min])
-
-    @property
-    def u_max(self) -> np.ndarray:
-        return np.array([self.speed_max])
-
-    def f(self, x):
-        return np.zeros_like(x)
-
-    def g(self, x):
-        return np.ones((x.shape[0], 1, 1))
 
     def position(self, x):
         p = np.empty((x.shape[0], 2))
@@ -54,21 +32,11 @@ class RoadVehicle1D(ControlAffineSystem):
         jac[:, 0, 0] = 1.0
         return jac
 
-    def fallback_control(self, x):
-        """Brake: the lowest admissible speed."""
-        return np.full((len(x), 1), self.speed_min)
-
     def velocity(self, x, u):
         """``(u, 0)``: the vehicle drives along the lane at speed ``u``."""
         v = np.zeros((len(u), 2))
         v[:, 0] = u[:, 0]
         return v
-
-    def step(self, x, u, dt):
-        """Exact: ``s + dt * u``."""
-        if u.shape != x.shape:
-            raise ShapeError(f"u must have shape {x.shape}; got {u.shape}")
-        return x + dt * u
 
 
 @dataclass(frozen=True, kw_only=True)

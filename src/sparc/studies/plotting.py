@@ -9,7 +9,7 @@ import numpy as np
 from sparc._io import atomic_write_bytes
 
 __all__ = ["pyplot", "save_figure", "plot_scenario_map", "plot_score_histograms", "plot_prediction_vs_speed",
-           "plot_collision_vs_alpha", "plot_training", "animate_episodes", "write_study_figures"]
+           "plot_collision_vs_alpha", "plot_training", "animate_episodes", "plot_shadow_clip", "write_study_figures"]
 
 
 def pyplot():
@@ -218,6 +218,53 @@ def animate_episodes(scenario, runs: dict, episodes, path, *, stride: int = 2, f
     data = tmp.read_bytes()
     tmp.unlink()
     return atomic_write_bytes(path, data)
+
+
+def plot_shadow_clip(result, data, path, clip: str | None = None) -> Path:
+    """A shadow replay's clip (default the busiest: most agent-steps): the pedestrians' tracks, the ego's route and
+    every agent's boxes at a few steps (left); the recorded, filtered and largest safe speeds
+    (right). ``result``: a :class:`sparc.shadow.ShadowResult` of ``data``'s clips."""
+    a, s = result.agent_steps, result.steps
+    if clip is None:
+        clip = result.clips[int(np.argmax(np.bincount(a["agent_clip"], minlength=len(result.clips))))]
+    index = result.clips.index(clip)
+    c = next(c for c in data.clips if c.name == clip)
+    plt = pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(13, 5.2), gridspec_kw={"width_ratios": [1.1, 1]})
+    for tr in c.tracks:
+        left.plot(tr.position[:, 0], tr.position[:, 1], color="0.6", lw=0.8)
+    ego_rows = [e for e, ego in enumerate(result.egos) if ego.clip == clip]
+    for e in ego_rows:
+        ego = result.egos[e]
+        pts = ego.route.points
+        left.plot(pts[:, 0], pts[:, 1], color="tab:red", lw=2, label="ego route" if e == ego_rows[0] else None)
+    mine = np.flatnonzero(a["agent_clip"] == index)
+    if len(mine):
+        steps = np.unique(a["agent_step"][mine])
+        for t in steps[np.linspace(0, len(steps) - 1, min(4, len(steps))).astype(int)]:
+            for i in mine[a["agent_step"][mine] == t]:
+                tr = c.tracks[a["agent_track"][i]]
+                row = t - int(tr.k[0])
+                for box in range(0, result.horizon, max(1, result.horizon // 4)):
+                    lo = a["centre"][i, box] - a["half"][i, box]
+                    w, h = 2 * a["half"][i, box]
+                    left.add_patch(plt.Rectangle(lo, w, h, fill=False, color="tab:blue", lw=0.6, alpha=0.7))
+                left.plot(*tr.position[row], "k.", ms=4)
+    left.set_aspect("equal")
+    left.set_title(f"{clip}: boxes at 4 steps, every {max(1, result.horizon // 4)}th horizon", fontsize=10)
+    left.legend(loc="best", fontsize=8)
+    rows = np.flatnonzero(s["step_clip"] == index)
+    t = np.arange(len(rows)) * data.dt
+    right.plot(t, s["recorded"][rows], label="recorded speed", color="k")
+    right.plot(t, s["largest"][rows], label="largest safe speed", color="tab:green")
+    right.plot(t, s["filtered"][rows], label="SPARC's speed (filtered recorded)", color="tab:blue", ls="--")
+    bad = rows[s["intervention"][rows]]
+    right.plot((bad - rows[0]) * data.dt, s["recorded"][bad], "rx", ms=4, label="intervention")
+    right.set_xlabel("time (s)")
+    right.set_ylabel("speed (m/s)")
+    right.set_title(f"alpha = {result.config.alpha:g}, d_safe = {result.config.d_safe:g} m")
+    right.legend(fontsize=8)
+    return save_figure(fig, path)
 
 
 def write_study_figures(study, config, predictor, calibrators) -> None:

@@ -28,10 +28,11 @@ import numpy as np
 
 from sparc._io import atomic_write_bytes, atomic_write_text, write_json
 from sparc._validation import check_alpha, check_choice, check_positive, check_positive_int
+from sparc.conformal import aci_misses_stream
 from sparc.errors import ConfigError
 from sparc.gating import GATE_RULES, choose_gates
-from sparc.metrics import Z95
-from sparc.recorded import ETHUCY_SCENES
+from sparc.metrics import clustered_interval
+from sparc.recorded import ETHUCY_SCENES, parse_source
 from sparc.studies.tables import interval, markdown, percent
 
 __all__ = ["FORMATS", "PREDICTORS", "DEFAULT_PREDICTORS", "REGIONS", "CALIBRATIONS", "PROTOCOLS", "STRATA",
@@ -217,27 +218,6 @@ def _strict_json(obj):
 
 # ------------------------------------------------------------------------------------------ statistics
 
-def clustered_interval(values, clusters, level_z: float = Z95) -> tuple[float, float, float]:
-    """Mean of ``values: (n,)`` (e.g. 0/1 coverage) and its cluster-robust interval over ``clusters: (n,)``.
-
-    ``p = sum(v) / n``, ``Var = C / (C - 1) sum_c (y_c - p n_c)^2 / n^2`` with ``y_c`` the sum and
-    ``n_c`` the count of cluster ``c``; returns ``(p, max(0, p - z sd), min(1, p + z sd))``; with one
-    cluster the interval is ``(0, 1)``.
-    """
-    values = np.asarray(values, dtype=float)
-    _, inverse = np.unique(np.asarray(clusters), return_inverse=True)
-    n, c = len(values), int(inverse.max()) + 1 if len(values) else 0
-    if n == 0:
-        raise ConfigError("clustered_interval needs at least one value; got 0")
-    p = float(values.mean())
-    if c < 2:
-        return p, 0.0, 1.0
-    y = np.bincount(inverse, weights=values, minlength=c)
-    m = np.bincount(inverse, minlength=c)
-    sd = math.sqrt(c / (c - 1) * float(np.sum((y - p * m) ** 2))) / n
-    return p, max(0.0, p - level_z * sd), min(1.0, p + level_z * sd)
-
-
 def paired_bootstrap(sq_a, sq_b, clusters, *, draws: int, seed: int) -> tuple[float, float, float]:
     """``RMSE_a - RMSE_b`` of squared errors ``sq_a, sq_b: (n,)`` on the same samples, with a 95 %
     percentile interval from ``draws`` resamples of whole clusters (clips) with replacement."""
@@ -277,51 +257,6 @@ def aci_misses(scores: np.ndarray, lengths: np.ndarray, cal_scores: np.ndarray, 
     return err
 
 
-def aci_misses_stream(scores: np.ndarray, times: np.ndarray, streams: np.ndarray, cal_scores: np.ndarray,
-                      alpha: float, gamma: float, delay: int) -> np.ndarray:
-    """Adaptive conformal inference with one state per *stream* (a clip: all its tracks, in time order).
-
-    ``scores: (S,)`` test scores made at integer grid times ``times: (S,)`` in streams ``streams: (S,)``.
-    Within a stream, every prediction at time ``t`` uses the level
-    ``alpha_t = alpha + gamma sum_{u <= t} (alpha - mean_{s: t_s + delay = u} err_s)``, one update per
-    time ``u`` at which outcomes become known (the positions ``delay`` steps after ``t_s``; the
-    mean keeps the step size of several pedestrians at once that of one track), the
-    quantile of ``cal_scores`` at rank ``ceil((n + 1)(1 - alpha_t))`` (whole plane above ``n``, empty
-    below 1) and ``err = score > q``. Returns the miss indicators ``(S,)``. Unlike :func:`aci_misses`
-    a new track starts from the state its clip has reached, not from ``alpha``.
-    """
-    scores, times = np.asarray(scores, dtype=float), np.asarray(times)
-    sorted_cal = np.sort(np.asarray(cal_scores, dtype=float))
-    n = len(sorted_cal)
-    err = np.zeros(len(scores), dtype=bool)
-    _, stream_id = np.unique(np.asarray(streams), return_inverse=True)
-    for sid in range(int(stream_id.max()) + 1 if len(scores) else 0):
-        rows = np.flatnonzero(stream_id == sid)
-        rows = rows[np.argsort(times[rows], kind="stable")]
-        t = times[rows]
-        known = t + delay  # when each outcome is known
-        by_known = np.argsort(known, kind="stable")
-        credit, pointer = 0.0, 0
-        for a, b in zip(*_runs(t)):
-            first = pointer
-            while pointer < len(rows) and known[by_known[pointer]] <= t[a]:
-                pointer += 1
-            if pointer > first:  # one update per time, by the mean error of the outcomes now known
-                credit += alpha - float(np.mean(err[rows[by_known[first:pointer]]]))
-            rank = math.ceil((n + 1) * (1 - (alpha + gamma * credit)) - 1e-12)
-            q = math.inf if rank > n else (-math.inf if rank < 1 else sorted_cal[rank - 1])
-            err[rows[a:b]] = scores[rows[a:b]] > q
-    return err
-
-
-def _runs(sorted_values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Starts and ends of the runs of equal values in a sorted array."""
-    starts = np.flatnonzero(np.r_[True, sorted_values[1:] != sorted_values[:-1]])
-    return starts, np.r_[starts[1:], len(sorted_values)]
-
-
-# ---------------------------------------------------------------------------------------------- folds
-
 def _load(config: RealStudyConfig, specs) -> "object":
     from sparc import recorded
 
@@ -331,13 +266,7 @@ def _load(config: RealStudyConfig, specs) -> "object":
         if config.require_vehicle and fmt != "ethucy":
             data = data.select([c.name for c in data.clips if c.has_vehicle])
         parts.append(data)
-    if len(parts) == 1:
-        return parts[0]
-    clips = tuple(dataclasses.replace(c, name=f"{d.format}:{c.name}", group=f"{d.format}/{c.group}",
-                                      tracks=tuple(dataclasses.replace(t, clip=f"{d.format}:{c.name}")
-                                                   for t in c.tracks))
-                  for d in parts for c in d.clips)
-    return recorded.RecordedData("+".join(d.format for d in parts), config.dt, clips)
+    return recorded.pool(parts)
 
 
 def _fold_ids(data, folds: int, seed: int) -> dict[str, int]:
@@ -818,23 +747,13 @@ def _plot_clip(path, clip, samples, predictions: dict, half: dict, dt: float, K:
 
 # ------------------------------------------------------------------------------------------------ CLI
 
-def _spec(text: str, default_format: str | None) -> tuple[str, Path]:
-    head, sep, tail = text.partition(":")
-    if sep and head in FORMATS:
-        return head, Path(tail)
-    if default_format is None:
-        raise ConfigError(f"data {text!r} names no format; write FORMAT:PATH with FORMAT one of "
-                          f"{', '.join(FORMATS)}, or pass --format")
-    return default_format, Path(text)
-
-
 def main_from_args(args: argparse.Namespace) -> int:
     """``sparc study real`` (declared in :mod:`sparc.cli`): the config from parsed ``args``, then :func:`run`."""
     from sparc.execution import set_threads
 
-    config = RealStudyConfig(data=tuple(_spec(d, args.format) for d in args.data),
-                             train_data=tuple(_spec(d, args.format) for d in args.train_data),
-                             test_data=tuple(_spec(d, args.format) for d in args.test_data),
+    config = RealStudyConfig(data=tuple(parse_source(d, args.format) for d in args.data),
+                             train_data=tuple(parse_source(d, args.format) for d in args.train_data),
+                             test_data=tuple(parse_source(d, args.format) for d in args.test_data),
                              protocols=None if args.protocols is None else tuple(args.protocols),
                              predictors=tuple(args.predictors), dt=args.dt,
                              horizons_s=None if args.horizons is None else tuple(args.horizons),
