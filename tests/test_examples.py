@@ -12,6 +12,7 @@ EXAMPLES = [
     "gym_policy.py",
     "several_pedestrians.py",
     "vehicle2d.py",
+    "sumo_crossing.py",
 ]
 
 

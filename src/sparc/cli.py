@@ -187,6 +187,12 @@ def _parser() -> argparse.ArgumentParser:
                          "reference,vanilla,cbf:paper,path:horizon_agent,path:none; see sparc.studies.paper."
                          "CONTROLLER_FAMILIES)")
 
+    p = bench.add_parser("sumo", help="SPARC at Eclipse SUMO's unsignalised crossing against the reference and "
+                                      "SUMO's own driver (needs the sumo extra)")
+    _shared(p, "episodes", "seed", "workers", "threads", "quiet", out="sparc-sumo")
+    p.add_argument("--alpha", type=float, default=0.1, help="miscoverage of the per-pedestrian regions (default 0.1)")
+    p.set_defaults(handler="sparc.cli:_sumo")
+
     p = sub.add_parser("fit", help="fit SPARC on recordings: the per-agent predictor, its gates and calibration",
                        description="Train the per-agent forecaster (the coupled model with its vehicle-free "
                                    "fallback, or constant velocity) on recorded clips, stop early and choose the "
@@ -498,6 +504,18 @@ def _authors(args) -> int:
                                                             collection_profile=args.collection_profile, executor=ex))
     if not args.quiet:
         print((args.out / f"{experiments.authors_prefix(args.pedestrian_model)}_table.md").read_text())
+    return 0
+
+
+def _sumo(args) -> int:
+    from sparc.studies.sumo import SumoBenchmarkConfig, run
+
+    config = SumoBenchmarkConfig(episodes=args.episodes or SumoBenchmarkConfig.episodes, alpha=args.alpha,
+                                 seed=args.seed)
+    _with_executor(args, lambda ex: run(config, args.out, executor=ex))
+    if not args.quiet:
+        print((args.out / "table.md").read_text())
+        print(f"results written to {args.out}/")
     return 0
 
 

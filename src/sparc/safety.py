@@ -1022,7 +1022,11 @@ class PathFilter:
     exact (:func:`closest_allowed`). Waiting short of a crossing and passing it before an agent
     arrives are both admissible; stopping where an agent will walk into the vehicle is not,
     which a barrier on the present state allows (the stopped-vehicle collisions of the one-step
-    SPARC). Where no admissible input keeps ``d_safe``, the input keeping the largest margin
+    SPARC). With ``footprint = (a, b)`` the vehicle is the rectangle ``2a`` long (along its
+    direction of motion) and ``2b`` wide around ``p(x)``, not a point: every box is grown by the
+    rectangle's axis-aligned extent at the present heading (exact for a vehicle moving along an
+    axis, as the road vehicle; a conservative box otherwise), and ``d_safe`` is kept from the body.
+    Where no admissible input keeps ``d_safe``, the input keeping the largest margin
     ``d < d_safe`` (bisection, to ``d_safe / 2**bisections``) is applied and the step is flagged
     infeasible; where even ``d = 0`` admits none, or an input is not finite, the system's
     fallback control. Compiled (numba), one episode at a time.
@@ -1044,6 +1048,7 @@ class PathFilter:
     system: ControlAffineSystem
     d_safe: float
     bisections: int = 8
+    footprint: tuple[float, float] | None = None
 
     def __post_init__(self):
         check_positive(self.d_safe, "d_safe", allow_zero=True)
@@ -1053,6 +1058,20 @@ class PathFilter:
                               f"input_dim={self.system.input_dim}")
         _check_speed_input(self.system)
         check_positive_int(self.bisections, "bisections", minimum=0)
+        if self.footprint is not None and (len(self.footprint) != 2 or not all(
+                math.isfinite(v) and v >= 0 for v in self.footprint)):
+            raise ConfigError(f"footprint must be (half length, half width) >= 0 in m; got {self.footprint!r}")
+
+    def _grown(self, half: np.ndarray, v1: np.ndarray) -> np.ndarray:
+        """``half: (batch, K, 2)`` grown by the footprint's axis-aligned extent at the heading of
+        ``v1: (batch, 2)`` (the direction the input moves the vehicle): ``(|c| a + |s| b, |s| a + |c| b)``."""
+        if self.footprint is None:
+            return half
+        a, b = self.footprint
+        norm = np.hypot(v1[:, 0], v1[:, 1])
+        c = np.abs(np.divide(v1[:, 0], norm, out=np.ones(len(v1)), where=norm > 0))
+        s = np.abs(np.divide(v1[:, 1], norm, out=np.zeros(len(v1)), where=norm > 0))
+        return half + np.stack([c * a + s * b, s * a + c * b], axis=1)[:, None, :]
 
     def __call__(self, x: np.ndarray, u_ref: np.ndarray, region: BoxRegion, lead_time, present=None) -> FilterResult:
         """Filter ``u_ref: (batch, 1)`` at ``x: (batch, n)`` against ``region`` (K boxes) holding
@@ -1077,6 +1096,7 @@ class PathFilter:
         ur = np.where(fault, 0.0, u_ref[:, 0])
         route = getattr(self.system, "route", None)
         if isinstance(route, Route):
+            half = self._grown(half, route.tangent(sound[:, 0]))
             u, feasible, h = _route_filter(route, sound[:, 0], lead_time, centre, half, present, float(self.d_safe), ur,
                                            lower, upper, fallback, self.bisections, fault)
             return FilterResult(u=u[:, None], h=h, active=~feasible | _changed(u, ur, lower, upper),
@@ -1087,6 +1107,7 @@ class PathFilter:
             raise ShapeError(f"{type(self.system).__name__}.position(x) and velocity(x, u) must give (batch, 2) = "
                              f"({len(x)}, 2); got {position.shape}, and {v0.shape} and {v_one.shape} at u = 0 and 1")
         v1 = v_one - v0
+        half = self._grown(half, v1)
         u, h, feasible = np.empty(len(x)), np.empty(centre.shape[:2]), np.empty(len(x), bool)
         _path_filter(position, v0, v1, lead_time, centre, half, present, float(self.d_safe), ur, lower, upper,
                      fallback, self.bisections, fault, u, feasible, h)

@@ -46,6 +46,9 @@ class Scenario(ABC):
     #: True where agents come and go (:meth:`turnover`): ``num_agents`` is then the number of slots,
     #: an empty slot's position NaN, and the simulator gives the controller a presence mask
     open_world = False
+    #: the most episodes one batch may hold (an external simulator's instance), None: any;
+    #: :func:`sparc.simulation.simulate` shards no larger
+    max_batch: int | None = None
 
     def __new__(cls, *args, **kwargs):
         if not is_dataclass(cls):

@@ -301,6 +301,8 @@ def simulate(scenario: Scenario, controller: Controller, *, episodes: int, seed:
     episodes = check_positive_int(episodes, "episodes")
     check_positive(scenario.dt, f"{type(scenario).__name__}.dt")
     shard_size = check_positive_int(shard_size, "shard_size")
+    if scenario.max_batch is not None:  # e.g. the crossings one SUMO instance steps together
+        shard_size = min(shard_size, scenario.max_batch)
     record = check_positive_int(record, "record", minimum=0)
     if record > episodes:
         raise ConfigError(f"record must be <= episodes={episodes}; got {record}")
