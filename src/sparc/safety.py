@@ -1025,7 +1025,9 @@ class PathFilter:
     SPARC). With ``footprint = (a, b)`` the vehicle is the rectangle ``2a`` long (along its
     direction of motion) and ``2b`` wide around ``p(x)``, not a point: every box is grown by the
     rectangle's axis-aligned extent at the present heading (exact for a vehicle moving along an
-    axis, as the road vehicle; a conservative box otherwise), and ``d_safe`` is kept from the body.
+    axis, as the road vehicle or a straight route along one; on other headings the rectangle's
+    bounding box, conservative while the heading holds, not where a route turns within the
+    look-ahead), and ``d_safe`` is kept from the body.
     Where no admissible input keeps ``d_safe``, the input keeping the largest margin
     ``d < d_safe`` (bisection, to ``d_safe / 2**bisections``) is applied and the step is flagged
     infeasible; where even ``d = 0`` admits none, or an input is not finite, the system's
