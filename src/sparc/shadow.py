@@ -243,6 +243,14 @@ def _agents_at(clip: Clip) -> dict[int, list[tuple[int, int]]]:
     return at
 
 
+def _present(clip: Clip, at: dict, k) -> tuple[list, list, np.ndarray]:
+    """The pedestrians at grid step ``k``: ``(track, row)`` pairs, their ids ``(ped_id, piece)`` and
+    positions ``(n, 2)``."""
+    here = at.get(int(k), [])
+    return (here, [(clip.tracks[i].ped_id, clip.tracks[i].piece) for i, _ in here],
+            np.array([clip.tracks[i].position[row] for i, row in here]).reshape(-1, 2))
+
+
 def shadow(fitted, data: RecordedData, config: ShadowConfig = ShadowConfig(), *, progress: bool = False
            ) -> ShadowResult:
     """Replay every clip of ``data`` with ``fitted`` (a per-agent :class:`sparc.pipeline.FittedSPARC`
@@ -303,17 +311,13 @@ def _replay(fitted, config, clip, clip_index, e_index, ego, steps, agent, result
     runtime = Runtime(system, fitted.controller(config.score, config.alpha, path_filter))
     at = _agents_at(clip)
     if e_index == 0:  # one untimed step first: the compiled kernels load and the forecaster warms up
-        here = at.get(int(ego.k[0]), [])
+        _, ids, y = _present(clip, at, ego.k[0])
         runtime.reset(u_prev=ego.u[:1])
-        runtime.act(np.array([ego.s[0]]), np.array([clip.tracks[i].position[row] for i, row in here]).reshape(-1, 2),
-                    np.array([min(float(ego.u[0]), top)]), ids=[(clip.tracks[i].ped_id, clip.tracks[i].piece)
-                                                                for i, _ in here])
+        runtime.act(np.array([ego.s[0]]), y, np.array([min(float(ego.u[0]), top)]), ids=ids)
     runtime.reset(u_prev=ego.u[:1])
     lead = fitted.dt * np.arange(1, fitted.predictor.horizon + 1)  # box j holds its agent j dt ahead
     for t in range(len(ego.u)):
-        here = at.get(int(ego.k[t]), [])
-        ids = [(clip.tracks[i].ped_id, clip.tracks[i].piece) for i, _ in here]
-        y = np.array([clip.tracks[i].position[row] for i, row in here]).reshape(-1, 2)
+        here, ids, y = _present(clip, at, ego.k[t])
         u_rec = float(ego.u[t])
         start = time.perf_counter()
         u, info = runtime.act(np.array([ego.s[t]]), y, np.array([min(u_rec, top)]), ids=ids)
@@ -346,10 +350,8 @@ def _replay(fitted, config, clip, clip_index, e_index, ego, steps, agent, result
             agent["agent_track"].append(i)
             agent["centre"].append(region.centre[0, slot])
             agent["half"].append(half[0, slot])
-        nxt = at.get(int(ego.k[t + 1]), [])
-        runtime.observe(np.array([clip.tracks[i].position[row] for i, row in nxt]).reshape(-1, 2),
-                        ids=[(clip.tracks[i].ped_id, clip.tracks[i].piece) for i, _ in nxt],
-                        applied=np.array([min(u_rec, top)]))
+        _, ids_next, y_next = _present(clip, at, ego.k[t + 1])
+        runtime.observe(y_next, ids=ids_next, applied=np.array([min(u_rec, top)]))
         if bar is not None:
             bar.update()
 
