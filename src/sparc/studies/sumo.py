@@ -8,7 +8,8 @@ SUMO): the reference (constant speed, no filter); SUMO's own driver (default spe
 way by SUMO's junction model, which knows where each person is going: a privileged baseline,
 :func:`sparc.integrations.sumo.sumo_driver`); SPARC with the path filter on the coupled regions,
 open-loop and closed-loop calibrated (recalibrated on rollouts of itself, certified on fresh
-ones); SPARC on constant-velocity regions. Results: ``OUT/results.json`` (``rows``), ``table.md``
+ones); SPARC on constant-velocity regions; the open-loop coupled rows again with smaller margins
+(``margins``: the speed a margin buys). Results: ``OUT/results.json`` (``rows``), ``table.md``
 and ``episode.png``; every simulation is stored per shard under ``OUT/shards`` and every fit under
 ``OUT/fits`` keyed by what made it, so a rerun resumes.
 """
@@ -55,6 +56,8 @@ class SumoBenchmarkConfig:
                                                                                    certify_trajectories=2_000))
     seed: int = 0
     scenario: object = field(default_factory=_scenario)
+    #: smaller margins (m, the body to the boxes) for the open-loop coupled rows: the speed a margin buys
+    margins: tuple[float, ...] = (0.25, 0.1)
 
     def __post_init__(self):
         for name in ("episodes", "history", "horizon", "train_trajectories", "val_trajectories", "cal_trajectories"):
@@ -103,6 +106,7 @@ def run(config: SumoBenchmarkConfig, out: Path, *, executor=None) -> dict:
     from sparc.control import ReferenceController
     from sparc.integrations.sumo import sumo_driver
     from sparc.pipeline import recalibrate_closed_loop
+    from sparc.safety import PathFilter
     from sparc.simulation import simulate
 
     out = Path(out)
@@ -128,6 +132,11 @@ def run(config: SumoBenchmarkConfig, out: Path, *, executor=None) -> dict:
         "sparc_constant_velocity": fits["constant_velocity"].controller("agent", config.alpha, path_filter,
                                                                         name="sparc_constant_velocity"),
     }
+    for margin in config.margins:
+        name = f"sparc_coupled_open_loop_margin_{margin:g}"
+        controllers[name] = fits["coupled"].controller(
+            "agent", config.alpha, PathFilter(system=scenario.system, d_safe=margin, footprint=scenario.footprint),
+            open_loop=True, name=name)
     rows, figure_runs = [], {}
     reference_rate = None
     for name, controller in controllers.items():
