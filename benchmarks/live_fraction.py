@@ -4,7 +4,9 @@ For N = 1, 3, 9 pedestrians, one shard of ``--episodes`` episodes of :class:`Aut
 reference and under SPARC (path filter, ``horizon_agent`` at alpha 0.15, a small fit), profiled:
 the fraction of stepped episode-steps that are live (before the episode finished), and the time of
 each pass that runs on every row of the shard to its end (agent model, system step, collision
-test, history window, tally) against the controller's, which already acts on live rows only::
+test, history window, tally; cumulative seconds under cProfile, after an untimed warm-up) against
+the controller's, which already acts on live rows only; the last column is ``(1 - live)`` times the
+every-row passes, what compaction could save at most::
 
     python benchmarks/live_fraction.py [--episodes 5000]
 """
@@ -29,6 +31,7 @@ PASSES = {"agent model": ("social_force.py", "step"), "system step": ("systems.p
 
 
 def profile(scenario, controller, episodes: int) -> tuple[float, dict, int]:
+    simulate(scenario, controller, episodes=64, seed=12)  # untimed: the compiled kernels load
     profiler = cProfile.Profile()
     profiler.enable()
     result = simulate(scenario, controller, episodes=episodes, seed=11, shard_size=episodes)
