@@ -295,3 +295,16 @@ def test_bad_recording_commands_are_refused_in_one_line(argv, message, capsys, t
     monkeypatch.chdir(tmp_path)
     code, out = _run(argv, capsys)
     assert code == 2 and out.err.count("\n") == 1 and message in out.err, out.err
+
+
+def test_vehicle_free_fit_never_sees_the_vehicle(tmp_path, capsys):
+    """``--predictor vehicle_free``: the coupled model's fallback alone, on data with a vehicle."""
+    from sparc.pipeline import FittedSPARC
+
+    root = _write_citr(tmp_path / "citr", 5)
+    fitted = tmp_path / "f.sparc"
+    code, out = _run(["fit", "--data", f"citr:{root}", "--predictor", "vehicle_free", "--horizon-s", "0.5",
+                      "--epochs", "2", "--out", str(fitted), "--quiet"], capsys)
+    assert code == 0, out.err
+    model = FittedSPARC.load(fitted).predictor.model
+    assert model.fallback is None and not model.config.vehicle

@@ -106,13 +106,13 @@ def test_benchmark_writes_its_rows_and_resumes(tmp_path):
     first = run(config, tmp_path)
     rows = {r["controller"]: r for r in first["rows"]}
     assert list(rows) == ["reference", "sumo_driver", "sparc_coupled_open_loop", "sparc_coupled_closed_loop",
-                          "sparc_constant_velocity", "sparc_coupled_open_loop_margin_0.2"]
+                          "sparc_decoupled", "sparc_constant_velocity", "sparc_coupled_open_loop_margin_0.2"]
     for r in rows.values():
         assert {"controller", "collision_rate", "collision_ci", "mean_speed", "coverage", "coverage_ci",
                 "nominal"} <= set(r)
     assert rows["reference"]["nominal"] is None and rows["sparc_coupled_open_loop"]["nominal"] == 0.7
     assert json.loads((tmp_path / "results.json").read_text())["rows"] == first["rows"]
-    assert (tmp_path / "episode.png").exists() and (tmp_path / "table.md").read_text().count("\n") == 8
+    assert (tmp_path / "episode.png").exists() and (tmp_path / "table.md").read_text().count("\n") == 9
     fits = sorted(p.name for p in (tmp_path / "fits").iterdir())
     again = run(config, tmp_path)
     assert again["rows"] == first["rows"] and sorted(p.name for p in (tmp_path / "fits").iterdir()) == fits

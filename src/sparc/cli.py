@@ -200,8 +200,8 @@ def _parser() -> argparse.ArgumentParser:
                                    "and write one checksummed fit.")
     p.add_argument("--data", nargs="+", required=True, help="recordings FORMAT:PATH (FORMAT: citr, dut, ethucy)")
     p.add_argument("--out", type=Path, required=True, help="the fit to write (FILE.sparc)")
-    p.add_argument("--predictor", choices=("coupled", "constant_velocity"), default="coupled",
-                   help="per-agent forecaster (default coupled)")
+    p.add_argument("--predictor", choices=("coupled", "vehicle_free", "constant_velocity"), default="coupled",
+                   help="per-agent forecaster (default coupled; vehicle_free: its fallback alone)")
     p.add_argument("--history", type=int, default=8, help="history length H in steps (default 8)")
     p.add_argument("--horizon-s", type=float, default=2.0, help="look-ahead of the regions in s (default 2.0)")
     p.add_argument("--dt", type=float, help="time step in s (default: 0.1 citr/dut, 0.4 ethucy)")

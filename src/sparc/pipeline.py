@@ -89,7 +89,7 @@ STAGES = ("collect", "split", "train", "evaluate", "calibrate")
 #: a fit's splits of whole trajectories (:attr:`FitConfig.sizes`)
 SPLITS = ("train", "val", "cal")
 #: :attr:`FitConfig.predictor`'s choices
-PREDICTORS = ("mlp", "coupled", "constant_velocity")
+PREDICTORS = ("mlp", "coupled", "vehicle_free", "constant_velocity")
 
 
 def stage_seeds(seed: int) -> dict[str, int]:
@@ -113,7 +113,8 @@ class FitConfig:
     ``"agent"`` calibration per history length, :class:`sparc.conformal.AgentCalibrator`):
     ``"coupled"``, :class:`sparc.coupled.CoupledPredictor` with its vehicle-free fallback
     (:func:`sparc.coupled.fit_gated`; ``coupled`` overrides fields of its
-    :class:`sparc.coupled.CoupledConfig`, whose seed is the train stage's), or
+    :class:`sparc.coupled.CoupledConfig`, whose seed is the train stage's), ``"vehicle_free"``,
+    that fallback alone (the decoupled forecaster: it never sees the system), or
     ``"constant_velocity"`` (no model).
     """
 
@@ -137,8 +138,8 @@ class FitConfig:
         if not isinstance(self.coupled, dict) or {"vehicle", "seed"} & set(self.coupled):
             raise ConfigError(f"FitConfig.coupled must be a dict of sparc.coupled.CoupledConfig fields other than "
                               f"vehicle and seed (both models are trained, from the run's seed); got {self.coupled!r}")
-        if self.predictor == "coupled" and self.history < 2:
-            raise ConfigError(f"FitConfig.history must be >= 2 for the coupled predictor; got {self.history}")
+        if self.predictor in ("coupled", "vehicle_free") and self.history < 2:
+            raise ConfigError(f"FitConfig.history must be >= 2 for the {self.predictor} predictor; got {self.history}")
 
     @property
     def per_agent(self) -> bool:
@@ -492,17 +493,20 @@ def _calibrate_per_agent(predictor: PerAgentPredictor, train: TrajectoryDataset,
 
 def _train_per_agent(parts: dict, config: FitConfig, dt: float, seed: int) -> tuple[PerAgentPredictor, dict]:
     """The per-agent predictor of ``config.predictor`` (:class:`FitConfig`) and its training record:
-    the coupled model and its fallback trained on every agent of the training split seen for
-    ``history`` states and the next ``horizon`` steps, stopped early and gated on the validation
-    split's."""
+    the coupled model and its fallback (or the fallback alone, ``"vehicle_free"``) trained on
+    every agent of the training split seen for ``history`` states and the next ``horizon`` steps,
+    stopped early and gated on the validation split's."""
     if config.predictor == "constant_velocity":
         return PerAgentPredictor(ConstantVelocity(config.horizon, dt)), {}
-    from sparc.coupled import CoupledConfig, fit_gated
+    from sparc.coupled import CoupledConfig, fit_coupled, fit_gated
 
     train = agent_samples(parts["train"], config.history, config.horizon)
     val = agent_samples(parts["val"], config.history, config.horizon)
-    log.info("training the coupled predictor on %d agent samples", len(train[2]))
+    log.info("training the %s predictor on %d agent samples", config.predictor, len(train[2]))
     coupled = CoupledConfig(**{**config.coupled, "seed": seed % 2 ** 31})
+    if config.predictor == "vehicle_free":
+        model, report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(coupled, vehicle=False))
+        return PerAgentPredictor(model), {"vehicle_free": report.to_dict(), "gate": None}
     model, training = fit_gated(train, val, dt=dt, config=coupled)
     return PerAgentPredictor(model), training
 

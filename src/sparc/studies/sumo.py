@@ -1,14 +1,15 @@
 """``sparc benchmark sumo``: controllers side by side at SUMO's unsignalised crossing, same seeds.
 
 Fit (SUMO rollouts under constant reference speeds drawn uniformly, the paper's collection): the
-per-agent coupled forecaster with its vehicle-free fallback, and constant velocity; both
-calibrate the per-pedestrian multi-step ``agent`` event. Controllers, each on ``episodes``
+per-agent coupled forecaster with its vehicle-free fallback, that fallback alone, and constant
+velocity; each calibrates the per-pedestrian multi-step ``agent`` event. Controllers, each on ``episodes``
 episodes of the same seed (common random numbers up to what the ego's own motion changes in
 SUMO): the reference (constant speed, no filter); SUMO's own driver (default speed mode, right of
 way by SUMO's junction model, which knows where each person is going: a privileged baseline,
 :func:`sparc.integrations.sumo.sumo_driver`); SPARC with the path filter on the coupled regions,
 open-loop and closed-loop calibrated (recalibrated on rollouts of itself, certified on fresh
-ones); SPARC on constant-velocity regions; the open-loop coupled rows again with smaller margins
+ones); SPARC on decoupled regions (the vehicle-free forecaster alone, calibrated alike) and on
+constant-velocity regions; the open-loop coupled rows again with smaller margins
 (``margins``: the speed a margin buys). Results: ``OUT/results.json`` (``rows``), ``table.md``
 and ``episode.png``; every simulation is stored per shard under ``OUT/shards`` and every fit under
 ``OUT/fits`` keyed by what made it, so a rerun resumes.
@@ -113,7 +114,7 @@ def run(config: SumoBenchmarkConfig, out: Path, *, executor=None) -> dict:
     scenario, start = config.scenario, time.perf_counter()
     timings = {}
     fits = {}
-    for predictor in ("coupled", "constant_velocity"):
+    for predictor in ("coupled", "vehicle_free", "constant_velocity"):
         t0 = time.perf_counter()
         fits[predictor] = _fit(config, predictor, out, executor)
         timings[f"fit_{predictor}"] = time.perf_counter() - t0
@@ -129,6 +130,7 @@ def run(config: SumoBenchmarkConfig, out: Path, *, executor=None) -> dict:
                                                               name="sparc_coupled_open_loop"),
         "sparc_coupled_closed_loop": coupled_closed.controller("agent", config.alpha, path_filter,
                                                                name="sparc_coupled_closed_loop"),
+        "sparc_decoupled": fits["vehicle_free"].controller("agent", config.alpha, path_filter, name="sparc_decoupled"),
         "sparc_constant_velocity": fits["constant_velocity"].controller("agent", config.alpha, path_filter,
                                                                         name="sparc_constant_velocity"),
     }
