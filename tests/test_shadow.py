@@ -242,6 +242,10 @@ def test_sparc_fit_and_shadow_on_vehicle_clips(tmp_path, capsys):
     code, out = _run(["shadow", "--fitted", str(fitted), "--data", f"citr:{root}", "--include-seen", "--alpha", "0.2",
                       "--out", str(tmp_path / "all"), "--quiet"], capsys)
     assert code == 0 and json.loads((tmp_path / "all" / "summary.json").read_text())["clips"] == 8
+    code, out = _run(["shadow", "--fitted", str(fitted), "--data", f"citr:{root}", "--alpha", "0.2", "--footprint",
+                      "1.2", "0.6", "--out", str(tmp_path / "body"), "--quiet"], capsys)
+    body = json.loads((tmp_path / "body" / "summary.json").read_text())
+    assert code == 0 and body["interventions"] >= summary["interventions"]  # a body is harder to keep clear
 
 
 def test_shadow_replays_the_recorded_speed_and_stops(tmp_path):

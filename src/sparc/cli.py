@@ -227,6 +227,8 @@ def _parser() -> argparse.ArgumentParser:
                                                    "the ego's highest recorded speed)")
     p.add_argument("--line", type=float, nargs=4, metavar=("X0", "Y0", "X1", "Y1"),
                    help="the virtual ego's line, m (default: along x through the pedestrians' centre)")
+    p.add_argument("--footprint", type=float, nargs=2, metavar=("HALF_LENGTH", "HALF_WIDTH"),
+                   help="the ego's body around its recorded point, m (default: a point)")
     p.add_argument("--vehicle-clips", action="store_true", help="only clips with a vehicle file")
     p.add_argument("--include-seen", action="store_true", help="replay clips the fit was made on too")
     _shared(p, "threads", "quiet", out=False)
@@ -580,7 +582,8 @@ def _shadow(args) -> int:
                               "not see (`sparc fit --test-fraction`), or pass --include-seen")
         data = data.select(unseen)
     config = ShadowConfig(alpha=args.alpha, score=args.score, d_safe=args.d_safe, speed=args.speed,
-                          speed_max=args.speed_max, line=None if args.line is None else tuple(args.line))
+                          speed_max=args.speed_max, line=None if args.line is None else tuple(args.line),
+                          footprint=None if args.footprint is None else tuple(args.footprint))
     result = shadow(fitted, data, config, progress=not args.quiet)
     write(result, args.out)
     if result.agent_steps["judged"].any():

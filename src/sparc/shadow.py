@@ -56,7 +56,8 @@ class ShadowConfig:
     answer, m/s (None: 1.5 times the ego's highest recorded speed, at least 1); ``speed``: the
     virtual ego's speed, m/s; ``line``: its line ``(x0, y0, x1, y1)`` m (None: along x through the
     centre of the clip's pedestrian positions, 5 m beyond them on each side); ``aci_gamma``: the
-    ACI step size.
+    ACI step size; ``footprint``: the ego's half length and half width (m) for the path filter's
+    body (:class:`sparc.safety.PathFilter`), None for a point.
     """
 
     alpha: float = 0.1
@@ -66,6 +67,7 @@ class ShadowConfig:
     speed: float = 3.0
     line: tuple | None = None
     aci_gamma: float = 0.005
+    footprint: tuple | None = None
 
     def __post_init__(self):
         check_alpha(self.alpha)
@@ -74,6 +76,10 @@ class ShadowConfig:
         check_positive(self.aci_gamma, "ShadowConfig.aci_gamma")
         if self.speed_max is not None:
             check_positive(self.speed_max, "ShadowConfig.speed_max")
+        if self.footprint is not None and (len(self.footprint) != 2 or not all(
+                math.isfinite(v) and v >= 0 for v in self.footprint)):
+            raise ConfigError(f"ShadowConfig.footprint must be (half length, half width) >= 0 in m; got "
+                              f"{self.footprint!r}")
         if self.line is not None and (len(self.line) != 4 or not np.all(np.isfinite(self.line))
                                       or self.line[:2] == self.line[2:]):
             raise ConfigError(f"ShadowConfig.line must be (x0, y0, x1, y1) with two distinct finite ends; got "
@@ -307,7 +313,7 @@ def _replay(fitted, config, clip, clip_index, e_index, ego, steps, agent, result
     """One ego episode through a :class:`Runtime`, appending to ``steps`` and ``agent``."""
     top = config.speed_max or max(1.0, 1.5 * float(np.max(ego.u, initial=0.0)))
     system = RouteVehicle1D(route=ego.route, speed_min=0.0, speed_max=top)
-    path_filter = PathFilter(system=system, d_safe=config.d_safe)
+    path_filter = PathFilter(system=system, d_safe=config.d_safe, footprint=config.footprint)
     runtime = Runtime(system, fitted.controller(config.score, config.alpha, path_filter))
     at = _agents_at(clip)
     if e_index == 0:  # one untimed step first: the compiled kernels load and the forecaster warms up
