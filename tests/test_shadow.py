@@ -312,3 +312,15 @@ def test_vehicle_free_fit_never_sees_the_vehicle(tmp_path, capsys):
     assert code == 0, out.err
     model = FittedSPARC.load(fitted).predictor.model
     assert model.fallback is None and not model.config.vehicle
+
+
+def test_track_dataset_of_tracks_of_one_state():
+    """Tracks of one state: one episode each, of no step, the state kept."""
+    from sparc.recorded import RecordedData, Track
+
+    track = Track("c", 1, 0, np.array([3]), np.array([0.3]), np.array([[1.0, 2.0]]), np.full((1, 0, 6), np.nan))
+    ds = track_dataset(RecordedData("ethucy", 0.4, (Clip("c", "g", ("f",), 0.4, False, (track,)),)), {})
+    traj = ds.trajectories
+    assert traj.length.tolist() == [0] and traj.agent_position.shape == (1, 2, 1, 2)
+    np.testing.assert_array_equal(traj.agent_position[0, 0, 0], [1.0, 2.0])
+    assert np.isnan(traj.agent_position[0, 1]).all() and np.isnan(traj.vehicle_position).all()

@@ -656,10 +656,10 @@ def track_dataset(data: RecordedData, scenario: dict):
     tracks = data.tracks
     if not tracks:
         raise ConfigError(f"no pedestrian track in the clips {[c.name for c in data.clips]}")
-    steps = max(len(tr) for tr in tracks) - 1
+    steps = max(max(len(tr) for tr in tracks) - 1, 1)  # one step at least: tracks of one state have none
     k = len(tracks)
     vehicle_position, vehicle_velocity = np.full((k, steps + 1, 2), np.nan), np.full((k, steps + 1, 2), np.nan)
-    agent_position, control = np.full((k, steps + 1, 1, 2), np.nan), np.full((k, max(steps, 1), 1), np.nan)
+    agent_position, control = np.full((k, steps + 1, 1, 2), np.nan), np.full((k, steps, 1), np.nan)
     length = np.zeros(k, np.int64)
     for i, tr in enumerate(tracks):
         n, seen = len(tr), tr.vehicle_present
@@ -669,11 +669,7 @@ def track_dataset(data: RecordedData, scenario: dict):
         control[i, :n - 1, 0] = np.where(seen[:-1], near[:-1, 5], np.nan)
         agent_position[i, :n, 0] = tr.position
         length[i] = n - 1
-    empty = np.full((k, max(steps, 1), 1, 2), np.nan)
-    if steps == 0:  # every track of one state: one step of nothing
-        vehicle_position, vehicle_velocity, agent_position = (np.concatenate([a, a], axis=1) for a in
-                                                              (vehicle_position, vehicle_velocity, agent_position))
-        agent_position[:, 1] = np.nan
+    empty = np.full((k, steps, 1, 2), np.nan)
     return TrajectoryDataset(Trajectories(vehicle_position, vehicle_velocity, agent_position, control, empty,
                                           empty.copy(), length), data.dt, scenario, {"recorded": data.format})
 
