@@ -368,10 +368,9 @@ def fit_gated(train: tuple, val: tuple, *, dt: float, config: CoupledConfig = Co
     and the two fits' reports with the gate choice. Where no training sample has a vehicle
     present (ETH/UCY, a recording without one), the vehicle-free model alone: a coupled model
     trained on none would meet a vehicle with untrained weights."""
-    if not np.isfinite(np.asarray(train[1], dtype=float)).all(axis=-1).any():
-        free, free_report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=False))
-        return free, {"vehicle_free": free_report.to_dict(), "gate": None}
     free, free_report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=False))
+    if not np.isfinite(np.asarray(train[1], dtype=float)).all(axis=-1).any():
+        return free, {"vehicle_free": free_report.to_dict(), "gate": None}
     model, report = fit_coupled(*train, val, dt=dt, config=dataclasses.replace(config, vehicle=True))
     choice = model.choose_gate(*val, fallback=free)
     return model, {"coupled": report.to_dict(), "vehicle_free": free_report.to_dict(),
