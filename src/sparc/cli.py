@@ -521,12 +521,13 @@ def _sumo(args) -> int:
     return 0
 
 
-def _recordings(args):
-    """The pooled recordings of ``--data`` at ``dt`` (the fit's, or ``--dt``, or the first format's default)."""
-    from sparc.recorded import load_recorded, parse_source, pool
+def _recordings(args, dt: float | None):
+    """The pooled recordings of ``--data`` at ``dt`` (None: the first format's default,
+    :data:`sparc.recorded.FORMAT_DEFAULTS`), never interpolated across a gap longer than a step."""
+    from sparc.recorded import FORMAT_DEFAULTS, load_recorded, parse_source, pool
 
     sources = [parse_source(d) for d in args.data]
-    dt = getattr(args, "dt", None) or (0.4 if sources[0][0] == "ethucy" else 0.1)
+    dt = dt or FORMAT_DEFAULTS[sources[0][0]]["dt"]
     parts = []
     for fmt, path in sources:
         data = load_recorded(path, fmt, dt=dt, max_gap=dt)
@@ -542,7 +543,7 @@ def _fit_recorded(args) -> int:
     from sparc.recorded import fit_splits
 
     set_threads(args.threads)
-    data = _recordings(args)
+    data = _recordings(args, args.dt)
     horizon = round(args.horizon_s / data.dt)
     if horizon < 1 or abs(horizon * data.dt - args.horizon_s) > 1e-9:
         raise ConfigError(f"--horizon-s must be a whole number (>= 1) of steps of dt={data.dt:g} s; got "
@@ -570,8 +571,7 @@ def _shadow(args) -> int:
 
     set_threads(args.threads)
     fitted = FittedSPARC.load(args.fitted)
-    args.dt = fitted.dt
-    data = _recordings(args)
+    data = _recordings(args, fitted.dt)
     recording = fitted.scenario.get("recording", {})
     seen = {(name, recording["content"][name]) for split, clips in recording.get("clips", {}).items()
             if split != "test" for name in clips}

@@ -52,9 +52,9 @@ from sparc._validation import check_positive, check_positive_int
 from sparc.errors import ConfigError, FileFormatError, ShapeError
 from sparc.prediction import history_windows, joint_state
 
-__all__ = ["CITR_FPS", "DUT_FPS", "ETHUCY_FPS", "FORMAT_FPS", "FPS_TOLERANCE", "ETHUCY_SCENES", "CITR_PED_HEADER",
-           "CITR_VEH_HEADER", "Track", "Clip", "RecordedData", "Samples", "resample", "read_citr_csv",
-           "read_ethucy_txt", "load_citr", "load_ethucy_file", "load_ethucy_scene", "load_recorded",
+__all__ = ["CITR_FPS", "DUT_FPS", "ETHUCY_FPS", "FORMAT_FPS", "FORMAT_DEFAULTS", "FPS_TOLERANCE", "ETHUCY_SCENES",
+           "CITR_PED_HEADER", "CITR_VEH_HEADER", "Track", "Clip", "RecordedData", "Samples", "resample",
+           "read_citr_csv", "read_ethucy_txt", "load_citr", "load_ethucy_file", "load_ethucy_scene", "load_recorded",
            "parse_source", "pool", "split_by_clip", "clip_digest", "track_dataset", "fit_splits"]
 
 CITR_FPS = 29.97
@@ -63,6 +63,9 @@ DUT_FPS = 23.976
 ETHUCY_FPS = 25.0
 #: Frame ids per second of each named format.
 FORMAT_FPS = {"citr": CITR_FPS, "dut": DUT_FPS, "ethucy": ETHUCY_FPS}
+#: Each named format's default grid: ``dt`` and ``max_gap`` (s; 0.4 s is ETH/UCY's annotation step).
+FORMAT_DEFAULTS = {"citr": {"dt": 0.1, "max_gap": 0.1}, "dut": {"dt": 0.1, "max_gap": 0.1},
+                   "ethucy": {"dt": 0.4, "max_gap": 0.4}}
 #: Largest relative mismatch ``|fps_hat / fps - 1|`` between the rate the velocity columns imply and
 #: the rate used. The filtered CITR files imply 28.5-29.6 fps against 29.97 (the filter lags by a few
 #: per cent); DUT read as CITR implies about 0.77 of the rate used.

@@ -28,7 +28,7 @@ from sparc.routes import Route
 from sparc.systems import ControlAffineSystem
 
 __all__ = ["BarrierValue", "region_barrier", "QPSolution", "verified", "solve_cbf_qp", "solve_qp_daqp", "SafetyFilter",
-           "FilterResult", "PathFilter", "excluded_interval", "closest_allowed", "route_intervals"]
+           "FilterResult", "PathFilter", "check_footprint", "excluded_interval", "closest_allowed", "route_intervals"]
 
 
 class BarrierValue(NamedTuple):
@@ -978,9 +978,10 @@ def _route_filter(route, s, tau, centre, half, present, d_safe, u_ref, lower, up
     bad_centre = (live & ~np.isfinite(centre).all(axis=2)).any(axis=1)
     fault |= bad_centre
     live &= ~fault[:, None]
+    centre = np.where(live[..., None], centre, 0.0)  # the boxes not read (absent, faulty rows) at 0
 
     def solve(d):
-        lo, hi = route_intervals(route, s, tau, np.where(live[..., None], centre, 0.0), half, d, lower, upper, live)
+        lo, hi = route_intervals(route, s, tau, centre, half, d, lower, upper, live)
         return closest_allowed(u_ref, lower, upper, lo, hi)
 
     u, feasible = solve(np.full(batch, d_safe))
@@ -997,7 +998,7 @@ def _route_filter(route, s, tau, centre, half, present, d_safe, u_ref, lower, up
             below, above = np.where(take, mid, below), np.where(stuck & ~found, mid, above)
     point = route.position(s[:, None] + u[:, None] * tau[None, :])  # (batch, K, 2)
     with np.errstate(invalid="ignore"):  # absent and faulty boxes: their NaN is not read
-        distance = BoxRegion(np.where(live[..., None], centre, 0.0), half).distance(point)[0]
+        distance = BoxRegion(centre, half).distance(point)[0]
     h = np.where(present, distance - d_safe, np.inf)
     top = np.max(np.where(live, np.abs(centre).max(axis=2), 0.0), axis=1, initial=0.0)
     clear = np.all(h >= 0.0, axis=1) | np.all(h >= -FEASIBILITY_TOLERANCE * (1.0 + d_safe + top)[:, None], axis=1)
@@ -1006,6 +1007,12 @@ def _route_filter(route, s, tau, centre, half, present, d_safe, u_ref, lower, up
     u = np.where(fault, fallback, u)
     h[fault] = np.nan
     return u, feasible, h
+
+
+def check_footprint(footprint, name: str) -> None:
+    """``footprint`` is None or ``(half length, half width)``, finite and ``>= 0`` m (:class:`PathFilter`)."""
+    if footprint is not None and (len(footprint) != 2 or not all(math.isfinite(v) and v >= 0 for v in footprint)):
+        raise ConfigError(f"{name} must be (half length, half width) >= 0 in m; got {footprint!r}")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -1060,9 +1067,7 @@ class PathFilter:
                               f"input_dim={self.system.input_dim}")
         _check_speed_input(self.system)
         check_positive_int(self.bisections, "bisections", minimum=0)
-        if self.footprint is not None and (len(self.footprint) != 2 or not all(
-                math.isfinite(v) and v >= 0 for v in self.footprint)):
-            raise ConfigError(f"footprint must be (half length, half width) >= 0 in m; got {self.footprint!r}")
+        check_footprint(self.footprint, "footprint")
 
     def _grown(self, half: np.ndarray, v1: np.ndarray) -> np.ndarray:
         """``half: (batch, K, 2)`` grown by the footprint's axis-aligned extent at the heading of

@@ -42,7 +42,7 @@ from sparc.recorded import Clip, RecordedData
 from sparc.regions import BoxRegion
 from sparc.routes import Route, RouteVehicle1D
 from sparc.runtime import Runtime
-from sparc.safety import PathFilter
+from sparc.safety import PathFilter, check_footprint
 
 __all__ = ["ShadowConfig", "Ego", "ShadowResult", "egos", "shadow", "write"]
 
@@ -76,10 +76,7 @@ class ShadowConfig:
         check_positive(self.aci_gamma, "ShadowConfig.aci_gamma")
         if self.speed_max is not None:
             check_positive(self.speed_max, "ShadowConfig.speed_max")
-        if self.footprint is not None and (len(self.footprint) != 2 or not all(
-                math.isfinite(v) and v >= 0 for v in self.footprint)):
-            raise ConfigError(f"ShadowConfig.footprint must be (half length, half width) >= 0 in m; got "
-                              f"{self.footprint!r}")
+        check_footprint(self.footprint, "ShadowConfig.footprint")
         if self.line is not None and (len(self.line) != 4 or not np.all(np.isfinite(self.line))
                                       or self.line[:2] == self.line[2:]):
             raise ConfigError(f"ShadowConfig.line must be (x0, y0, x1, y1) with two distinct finite ends; got "
@@ -377,8 +374,7 @@ def _judge(result: ShadowResult, agent: dict, data: RecordedData, calibrator) ->
         future[i, :len(later)] = later
     seen = np.isfinite(future).all(axis=2)  # (A, k): the track lasts to t + j
     judged = seen[:, 0]
-    with np.errstate(invalid="ignore"):
-        inside = (np.abs(future - centre) <= half).all(axis=2) | ~seen
+    inside = BoxRegion(centre, half).contains(future) | ~seen  # box j of each agent-step against its t + j
     a["covered"] = inside.all(axis=1) & judged
     a["judged"] = judged
     a["area"] = np.prod(2 * half, axis=2).mean(axis=1) if count else np.zeros(0)

@@ -32,7 +32,7 @@ from sparc.conformal import aci_misses_stream
 from sparc.errors import ConfigError
 from sparc.gating import GATE_RULES, choose_gates
 from sparc.metrics import clustered_interval
-from sparc.recorded import ETHUCY_SCENES, parse_source
+from sparc.recorded import ETHUCY_SCENES, FORMAT_DEFAULTS, parse_source
 from sparc.studies.tables import interval, markdown, percent
 
 __all__ = ["FORMATS", "PREDICTORS", "DEFAULT_PREDICTORS", "REGIONS", "CALIBRATIONS", "PROTOCOLS", "STRATA",
@@ -50,8 +50,6 @@ CALIBRATIONS = ("trajectory", "step")
 PROTOCOLS = ("clips", "scenario", "scene", "transfer")
 #: Distance strata (m) to the nearest vehicle at the prediction time; "all" also counts samples without one.
 STRATA = {"all": (-math.inf, math.inf), "<5m": (0.0, 5.0), "5-10m": (5.0, 10.0), ">10m": (10.0, math.inf)}
-FORMAT_DEFAULTS = {"citr": {"dt": 0.1, "max_gap": 0.1}, "dut": {"dt": 0.1, "max_gap": 0.1},
-                   "ethucy": {"dt": 0.4, "max_gap": 0.4}}
 _KALMAN_ACCEL = (0.25, 0.5, 1.0, 2.0, 4.0)  # m/s^2, chosen on the training clips
 
 
