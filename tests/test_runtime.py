@@ -134,3 +134,41 @@ def test_a_runtime_from_a_fit_and_a_filter_in_one_call():
         sparc.Runtime.from_fit(fitted, "joint", 0.1, "cbf")
     with pytest.raises(ConfigError, match="refit SPARC for the new control period"):
         sparc.Runtime.from_fit(fitted, "joint", 0.1, safety_filter, dt=0.2)
+
+
+class _RecordingRows(_Recording):
+    rows_independent = True  # what it remembers is for the test, not for its actions
+
+
+def test_take_keeps_the_rows_windows_and_last_controls():
+    """After take(rows) the runtime runs those episodes only, as if it had never held the others."""
+    system = RoadVehicle1D(lane_y=0.0)
+    both, kept = _RecordingRows(), _RecordingRows()
+    all_rows, one_row = Runtime(system, both), Runtime(system, kept)
+    all_rows.reset(3, u_prev=[[1.0], [2.0], [3.0]]), one_row.reset(1, u_prev=[[2.0]])
+    x, y, u_ref = np.zeros((3, 1)), np.zeros((3, 1, 2)), np.array([[4.0], [5.0], [6.0]])
+    all_rows.act_batch(x, y, u_ref), one_row.act_batch(x[1:2], y[1:2], u_ref[1:2])
+    with pytest.raises(IncorrectOrderError, match="call observe before take"):
+        all_rows.take(np.array([1]))
+    all_rows.observe_batch(y + 1.0), one_row.observe_batch(y[1:2] + 1.0)
+    all_rows.take(np.array([1]))
+    for runtime in (all_rows, one_row):
+        runtime.act_batch(x[1:2] + 1.0, y[1:2] + 1.0, u_ref[1:2] + 1.0)
+    np.testing.assert_array_equal(both.seen[-1].window, kept.seen[-1].window)
+
+
+def test_take_refuses_rows_that_are_not_increasing_indices_and_a_stateful_controller():
+    runtime = Runtime(RoadVehicle1D(lane_y=0.0), ReferenceController())
+    with pytest.raises(IncorrectOrderError, match="take needs a batch that has acted"):
+        runtime.take(np.array([0]))
+    runtime.reset(2)
+    runtime.act_batch(np.zeros((2, 1)), np.zeros((2, 1, 2)), np.ones((2, 1)))
+    runtime.observe_batch(np.zeros((2, 1, 2)))
+    with pytest.raises(ConfigError, match=re.escape("increasing episode indices in [0, 2); got array([1, 0])")):
+        runtime.take(np.array([1, 0]))
+    stateful = Runtime(RoadVehicle1D(lane_y=0.0), _Recording())
+    stateful.reset(2)
+    stateful.act_batch(np.zeros((2, 1)), np.zeros((2, 1, 2)), np.ones((2, 1)))
+    stateful.observe_batch(np.zeros((2, 1, 2)))
+    with pytest.raises(ConfigError, match="is not rows_independent"):
+        stateful.take(np.array([0]))

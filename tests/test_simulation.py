@@ -263,7 +263,7 @@ def test_stop_and_go_collection_brakes_waits_and_restarts():
         AuthorsScenario(max_wait=-1.0)
 
 
-def _authors_controllers(agents: int):
+def _authors_controllers(agents: int, pedestrian_model: str = "released"):
     """An untrained one-step MLP under the CBF-QP and a 15-step one under the path filter (the
     speed of the closed loop does not depend on training; the bookkeeping is what is tested)."""
     from sparc.mlp import MLPPredictor
@@ -271,7 +271,7 @@ def _authors_controllers(agents: int):
     from sparc.prediction import HorizonPredictor
     from sparc.safety import PathFilter
 
-    scenario = AuthorsScenario(pedestrians=agents, pedestrian_model="released")
+    scenario = AuthorsScenario(pedestrians=agents, pedestrian_model=pedestrian_model)
     features, k = 4 + 2 * agents, 15
     one = MLPPredictor(history=5, features=features, agents=agents)
     many = HorizonPredictor(MLPPredictor(history=5, features=features, agents=agents * k), k)
@@ -282,29 +282,32 @@ def _authors_controllers(agents: int):
                       SPARCController(many, radius, path, scenario.dt, name="sparc_path")]
 
 
-@pytest.mark.parametrize("agents", [1, 3])
-def test_episodes_whose_results_are_final_are_dropped_without_changing_a_number(agents, monkeypatch):
+@pytest.mark.parametrize("agents, pedestrian_model", [(1, "released"), (3, "released"), (3, "paper")])
+def test_episodes_whose_results_are_final_are_dropped_without_changing_a_number(agents, pedestrian_model, monkeypatch):
     """Rows-independent controllers stop acting for episodes that finished (and whose last
-    multi-step region was scored): every summary and recorded trajectory stays bit-identical."""
+    multi-step region was scored), and the batch shrinks to the episodes still needed: every
+    summary and recorded trajectory stays bit-identical."""
     from sparc.runtime import Runtime
 
-    scenario, controllers = _authors_controllers(agents)
-    sizes = []
+    scenario, controllers = _authors_controllers(agents, pedestrian_model)  # the paper's draws noise
+    sizes, batches = [], []
     act_batch = Runtime.act_batch
 
     def spy(self, x, y, u_ref, *, rows=None, present=None):
         sizes.append(len(x) if rows is None else len(rows))
+        batches.append(len(x))
         return act_batch(self, x, y, u_ref, rows=rows, present=present)
 
     monkeypatch.setattr(Runtime, "act_batch", spy)
     for ctl in controllers:
-        sizes.clear()
+        sizes.clear(), batches.clear()
         dropped = simulate(scenario, ctl, episodes=600, seed=5, shard_size=300, record=12)
         assert min(sizes) < 300, "no episode was dropped: the test tests nothing"
+        assert min(batches) <= 150, "the batch never shrank: the test tests nothing"
         ctl.rows_independent = False  # the same controller acting for every episode, as before
-        sizes.clear()
+        sizes.clear(), batches.clear()
         full = simulate(scenario, ctl, episodes=600, seed=5, shard_size=300, record=12)
-        assert min(sizes) == 300
+        assert min(sizes) == min(batches) == 300
         for f in full.summary.__dataclass_fields__:
             np.testing.assert_array_equal(getattr(dropped.summary, f), getattr(full.summary, f), err_msg=f)
         for f in full.trajectories.__dataclass_fields__:
@@ -355,6 +358,49 @@ def test_a_dropped_episode_is_one_whose_last_region_was_scored():
     assert len(set(full.length)) > 3 and full.horizon_steps.sum() > 0
     for f in full.__dataclass_fields__:
         np.testing.assert_array_equal(getattr(dropped, f), getattr(full, f), err_msg=f)
+
+
+def test_agent_state_is_taken_by_rows_and_a_model_that_cannot_is_stepped_whole():
+    """AgentModel.take indexes arrays on the batch axis, containers item by item; a model whose
+    take raises NotImplementedError keeps every episode stepped, with the same numbers."""
+    from sparc.agents import AgentModel
+    from sparc.models.social_force import ReleasedSocialForcePedestrian
+
+    state = (np.arange(6.0).reshape(3, 2), {"v": np.arange(3), "k": 2.0}, None)
+    taken = AgentModel.take(ReleasedSocialForcePedestrian(), state, np.array([0, 2]))
+    np.testing.assert_array_equal(taken[0], [[0.0, 1.0], [4.0, 5.0]])
+    np.testing.assert_array_equal(taken[1]["v"], [0, 2])
+    assert taken[1]["k"] == 2.0 and taken[2] is None
+
+    class Whole(ReleasedSocialForcePedestrian):
+        def take(self, state, rows):
+            raise NotImplementedError
+
+    from sparc.models.scenarios import AuthorsScenario
+
+    scenario, (_, path) = _authors_controllers(3)
+    whole = AuthorsScenario(pedestrians=3, pedestrian_model="released", agent_model=Whole(scenario.agent.config))
+    a = simulate(scenario, path, episodes=300, seed=4, shard_size=300).summary
+    b = simulate(whole, path, episodes=300, seed=4, shard_size=300).summary
+    for f in a.__dataclass_fields__:
+        np.testing.assert_array_equal(getattr(a, f), getattr(b, f), err_msg=f)
+
+
+def test_draws_after_a_compaction_are_the_shards_and_other_draws_are_refused():
+    from sparc.simulation import _Draws
+
+    rows = np.array([1, 3])
+    draws = _Draws(np.random.default_rng(0), 4, rows)
+    full = np.random.default_rng(0).standard_normal((4, 2, 2))
+    np.testing.assert_array_equal(draws.standard_normal((2, 2, 2)), full[rows])
+    out = np.empty((2, 2, 2))
+    assert draws.standard_normal(out=out) is out
+    np.testing.assert_array_equal(out, np.random.default_rng(0).standard_normal((2, 4, 2, 2))[1][rows])
+    with pytest.raises(ShapeError, match=re.escape("a size led by the batch axis (2 episodes still stepped); got size "
+                                                   "(3,)")):
+        draws.uniform(size=(3,))
+    with pytest.raises(ShapeError, match="scalar parameters"):
+        draws.normal(np.zeros(2), 1.0, (2,))
 
 
 def test_rows_to_act_keeps_live_episodes_open_windows_recorded_ones_and_a_minimum():

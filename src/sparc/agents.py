@@ -58,6 +58,20 @@ class AgentModel(ABC):
         :meth:`sample_velocity` and keep the state."""
         return self.sample_velocity(vehicle_position, vehicle_velocity, y, rng), state
 
+    def take(self, state, rows: np.ndarray):
+        """The state of the episodes ``rows`` only (sorted indices into the batch): the simulator
+        stops stepping episodes whose results are final (:func:`sparc.simulation.simulate`). By
+        default arrays are indexed on their leading (batch) axis, tuples, lists and dicts item by
+        item, None and other values kept; a model whose state holds the batch otherwise (e.g. an
+        external simulator's world) raises ``NotImplementedError``, and every episode is stepped."""
+        if isinstance(state, np.ndarray) and state.ndim:
+            return state[rows]
+        if isinstance(state, (tuple, list)):
+            return type(state)(self.take(item, rows) for item in state)
+        if isinstance(state, dict):
+            return {key: self.take(item, rows) for key, item in state.items()}
+        return state
+
     def mean_velocity(self, vehicle_position, vehicle_velocity, y) -> np.ndarray:
         """Noise-free velocity ``phi(X, Y)`` where the model has one (for figures)."""
         raise NotImplementedError(f"{type(self).__name__} has no closed-form mean velocity")

@@ -89,6 +89,7 @@ class EpisodeTally:
     positions are known (a ring of the last ``k`` positions). Where agents come and go, ``present``
     and ``present_next: (batch, N)`` mark the slots holding an agent before and after the step: a
     region counts for the agents present at its step, each box while its agent is still seen.
+    After :meth:`take`, a step's arrays hold the episodes still counted only.
     """
 
     def __init__(self, batch: int, agents: int, stopped_speed: float):
@@ -104,6 +105,13 @@ class EpisodeTally:
         self._pending = []  # regions waiting for positions: [region, step made, live, rows, present, classes]
         self._ring = None  # the last k positions, step t in slot t % k: (batch, N, k, 2)
         self._seen = None  # agents come and go: who was present at each of the last k steps, (batch, N, k)
+        self._index = None  # the episodes a step's rows are (after take), None: all, in order
+        self._all = np.arange(batch)
+
+    def take(self, rows: np.ndarray) -> None:
+        """Count the episodes ``rows`` only from the next step on (increasing positions among the
+        rows of the last step): the others' counts are final (live no more, no window open)."""
+        self._index = np.asarray(rows) if self._index is None else self._index[rows]
 
     def open_windows(self) -> bool:
         """Some live step's multi-step region still waits for positions."""
@@ -112,43 +120,46 @@ class EpisodeTally:
     def step(self, t: int, live: np.ndarray, velocity: np.ndarray, collided: np.ndarray, y_next: np.ndarray,
              action: "Action", rows: np.ndarray | None = None, *, present: np.ndarray | None = None,
              present_next: np.ndarray | None = None) -> None:
-        """``rows``: the episodes the action's region, filter and horizon region cover (sorted
-        indices, every live one among them; None: all)."""
-        batch, velocity = len(self.collision_step), np.asarray(velocity, dtype=float)
+        """``rows``: the rows of this step the action's region, filter and horizon region cover
+        (sorted indices, every live one among them; None: all)."""
+        index, velocity = self._index, np.asarray(velocity, dtype=float)
+        batch = len(self.collision_step) if index is None else len(index)
         if (np.shape(live) != (batch,) or velocity.shape != (batch, 2)
                 or np.ndim(collided) != 2 or len(collided) != batch):
             raise ShapeError(f"a tally of {batch} episodes needs live ({batch},), velocity ({batch}, 2) and collided "
                              f"({batch}, N); got {np.shape(live)}, {velocity.shape} and {np.shape(collided)}")
         new = np.empty(batch, bool)
-        _count_motion(t, live, velocity, collided, self.stopped_speed, self.collision_step, self.stopped,
-                      self.speed_sum, self.live_steps, new)
-        sel = slice(None) if rows is None else rows
-        live_sel = live[sel]
-        first = np.flatnonzero(new[sel])  # new collisions, as positions in sel
-        at = first if rows is None else rows[first]
+        _count_motion(t, live, velocity, collided, self.stopped_speed, self._all if index is None else index,
+                      self.collision_step, self.stopped, self.speed_sum, self.live_steps, new)
+        loc = slice(None) if rows is None else rows  # the action's rows among this step's
+        sel = loc if index is None else index[loc]  # those rows' episodes
+        live_sel = live[loc]
+        first = np.flatnonzero(new[loc])  # new collisions, as positions in loc
+        at = first if rows is None and index is None else sel[first]
         if action.region is not None:
-            inside = action.region.contains(y_next[sel])
+            inside = action.region.contains(y_next[loc])
             if present is not None:  # only agents there at both ends of the step count
-                inside |= ~(present[sel] & present_next[sel])
+                inside |= ~(present[loc] & present_next[loc])
             inside = np.all(inside, axis=1)
             self.covered[sel] += inside & live_sel
             self.regions[sel] += live_sel
             self.covered_hit[at] = inside[first]
             area = np.broadcast_to(action.region.area(), live_sel.shape + y_next.shape[1:2])
             if present is not None:  # the boxes of the agents there
-                area = np.where(present[sel], area, 0.0)
+                area = np.where(present[loc], area, 0.0)
             self.area_sum[sel] += area.sum(axis=1) * live_sel
         if action.horizon_region is not None:
-            self._pending.append([action.horizon_region, t, live_sel, sel, None if present is None else present[sel],
+            self._pending.append([action.horizon_region, t, live_sel, sel, None if present is None else present[loc],
                                   action.agent_class])
             if self._ring is None:
-                self._ring = np.empty(live.shape + action.horizon_region.centre.shape[1:])
+                self._ring = np.empty(self.collision_step.shape + action.horizon_region.centre.shape[1:])
                 if present is not None:
                     self._seen = np.zeros(self._ring.shape[:3], bool)
         if self._ring is not None:  # y_next is the position for box j of the region made at step t - j
-            self._ring[:, :, t % self._ring.shape[2]] = y_next
+            episodes = slice(None) if index is None else index
+            self._ring[episodes, :, t % self._ring.shape[2]] = y_next
             if self._seen is not None:
-                self._seen[:, :, t % self._ring.shape[2]] = present_next
+                self._seen[episodes, :, t % self._ring.shape[2]] = present_next
         while self._pending and t - self._pending[0][1] + 1 == self._pending[0][0].centre.shape[2]:
             region, made, was_live, made_sel, there, agent_class = self._pending.pop(0)
             if there is None:
@@ -207,21 +218,23 @@ def _seen_boxes(region, ring: np.ndarray, seen: np.ndarray, made: int, there: np
 
 
 @kernel
-def _count_motion(t, live, velocity, collided, stopped_speed, collision_step, stopped, speed_sum, live_steps, new):
-    """The first step of :meth:`EpisodeTally.step`, row by row: ``speed = sqrt(0 + v_x^2 + v_y^2)``
-    (as numpy's einsum and sqrt), ``new``: a first collision of a live episode (any of ``collided:
-    (batch, N)``), which records ``t`` and whether ``speed < stopped_speed``; ``speed_sum +=
-    speed * live``, ``live_steps += live``."""
+def _count_motion(t, live, velocity, collided, stopped_speed, episode, collision_step, stopped, speed_sum, live_steps,
+                  new):
+    """The first step of :meth:`EpisodeTally.step`, row ``b`` (episode ``e = episode[b]``) by row:
+    ``speed = sqrt(0 + v_x^2 + v_y^2)`` (as numpy's einsum and sqrt), ``new[b]``: a first collision
+    of a live episode (any of ``collided: (batch, N)``), which records ``t`` and whether ``speed <
+    stopped_speed``; ``speed_sum[e] += speed * live``, ``live_steps[e] += live``."""
     for b in range(live.size):
+        e = episode[b]
         speed = math.sqrt(0.0 + velocity[b, 0] * velocity[b, 0] + velocity[b, 1] * velocity[b, 1])
         hit = False
         for i in range(collided.shape[1]):
             hit = hit or collided[b, i]
-        new[b] = hit and live[b] and collision_step[b] < 0
+        new[b] = hit and live[b] and collision_step[e] < 0
         if new[b]:
-            collision_step[b], stopped[b] = t, speed < stopped_speed
-        speed_sum[b] += speed * (1.0 if live[b] else 0.0)
-        live_steps[b] += live[b]
+            collision_step[e], stopped[e] = t, speed < stopped_speed
+        speed_sum[e] += speed * (1.0 if live[b] else 0.0)
+        live_steps[e] += live[b]
 
 
 def clopper_pearson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:

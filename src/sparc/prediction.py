@@ -76,6 +76,11 @@ class HistoryBuffer:
             _shift_in(self.window, z)
         return self.window
 
+    def take(self, rows: np.ndarray) -> None:
+        """Keep the windows of the episodes ``rows`` only (indices into the batch)."""
+        if self.window is not None:
+            self.window = self.window[rows]
+
     def widen(self, agents: int) -> None:
         """Room for ``agents`` agents (``F = 4 + 2 agents``): new slots hold NaN (no agent yet)."""
         if self.window is not None and 4 + 2 * agents > self.window.shape[2]:

@@ -166,6 +166,21 @@ class Runtime:
             raise ConfigError(f"rows must be increasing episode indices in [0, {batch}); got {rows!r}")
         return rows
 
+    def take(self, rows: np.ndarray) -> None:
+        """Run the episodes ``rows`` (increasing indices into the batch) only from the next
+        :meth:`act_batch` on, e.g. those still running: their history windows and last controls
+        are kept, the others dropped. For a ``rows_independent`` controller, between an observe and
+        the next act."""
+        if self._pending is not None:
+            raise IncorrectOrderError("Incorrect method order: call observe before take.")
+        if self._u_prev is None or self._slots is not None:
+            raise IncorrectOrderError("take needs a batch that has acted (act_batch), not a robot's agents by id")
+        rows = self._check_rows(rows, len(self._u_prev))
+        self._buffer.take(rows)
+        self._u_prev = self._u_prev[rows]
+        if self._age is not None:
+            self._age = self._age[rows]
+
     def observe_batch(self, y_next: np.ndarray, applied: np.ndarray | None = None) -> None:
         """The agents' positions ``y_next: (batch, N, 2)`` after the last :meth:`act_batch` (the
         shape of its ``y``); ``applied: (batch, m)``, the control the system actually ran (default

@@ -5,6 +5,12 @@ agents' noise from ``SeedSequence(seed).spawn(shards)[i]``, so for a given ``see
 ``shard_size`` every controller sees the same episodes and the same noise (common random
 numbers) and results do not depend on how shards are scheduled. Only per-episode summaries are
 kept, plus full trajectories of the first ``record`` episodes.
+
+Under a ``rows_independent`` controller in a closed world, episodes whose results are final stop
+being stepped: the controller skips them at once, and the batch itself shrinks to the episodes
+still needed whenever they fall to half of it (the scenario's, system's and agent model's methods
+act row by row, as their batched interfaces say). Every number stays bit-identical: the agent
+model's draws are still made for the whole shard and the rows still stepped kept (:class:`_Draws`).
 """
 
 from __future__ import annotations
@@ -130,10 +136,13 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     p, v = system.position(x), system.velocity(x, u_prev)
     first_dead = np.where(scenario.finished(x, y), 0, scenario.steps)  # the first step each episode is not live
     rows, window = None, 1
+    compact = controller.rows_independent and present is None
+    episodes = np.arange(batch)  # the shard's episodes still stepped, in order
+    draws = noise_rng  # the agent model's generator (after a compaction, _Draws over it)
     for t in range(scenario.steps):
         action = runtime.act_batch(x, y, scenario.reference_control(t, x, reference), rows=rows, present=present)
         v_now = system.velocity(x, action.u)
-        agent_velocity, agent_state = agent.step(p, v_now if agent.sees_control else v, y, agent_state, noise_rng)
+        agent_velocity, agent_state = agent.step(p, v_now if agent.sees_control else v, y, agent_state, draws)
         y_next = y + dt * agent_velocity
         present_next = None
         if present is not None:  # leaving (NaN) and arriving (in slots empty before the step)
@@ -155,6 +164,18 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
             if action.horizon_region is not None:
                 window = action.horizon_region.centre.shape[2]
             rows = _rows_to_act(t + 1, first_dead, window, record)
+            if compact and rows is not None and 2 * len(rows) <= len(episodes):
+                try:
+                    agent_state = agent.take(agent_state, rows)
+                except NotImplementedError:  # its state holds the batch otherwise: step every episode
+                    compact = False
+                else:
+                    x, y, reference, p, v, first_dead = (a[rows] for a in (x, y, reference, p, v, first_dead))
+                    runtime.take(rows)
+                    tally.take(rows)
+                    episodes = episodes[rows]
+                    draws = _Draws(noise_rng, batch, episodes)
+                    rows = None
         if progress is not None:
             progress.update(batch)
         if np.all(first_dead <= t + 1) and not tally.open_windows():
@@ -163,6 +184,43 @@ def _run_shard(scenario: Scenario, controller: Controller, seq: np.random.SeedSe
     if rec is not None:
         rec.hold(t + 1, p, v, y, action.u, tally.live_steps)
     return tally.summary(), None if rec is None else rec.trajectories
+
+
+class _Draws:
+    """The draws of ``rng`` for a shard of ``batch`` episodes of which only ``rows`` are still
+    stepped: every draw with a leading batch axis is made for all ``batch`` and the rows kept,
+    so each episode sees the noise it would see with every episode stepped."""
+
+    def __init__(self, rng: np.random.Generator, batch: int, rows: np.ndarray):
+        self.rng, self.batch, self.rows = rng, batch, rows
+
+    def _full(self, size, *parameters) -> tuple:
+        """The shard's shape of a draw of ``size`` (scalar ``parameters`` only)."""
+        shape = () if size is None else tuple(np.atleast_1d(size))
+        if not shape or shape[0] != len(self.rows) or any(np.ndim(p) for p in parameters):
+            raise ShapeError(f"an agent model's draws must have scalar parameters and a size led by the batch axis "
+                             f"({len(self.rows)} episodes still stepped); got size {size} and parameters of shapes "
+                             f"{[np.shape(p) for p in parameters]} (a model drawing otherwise: make its take raise "
+                             "NotImplementedError, and every episode is stepped)")
+        return (self.batch,) + shape[1:]
+
+    def standard_normal(self, size=None, dtype=np.float64, out=None):
+        if out is None:
+            return self.rng.standard_normal(self._full(size), dtype)[self.rows]
+        out[...] = self.rng.standard_normal(self._full(out.shape), out.dtype)[self.rows]
+        return out
+
+    def normal(self, loc=0.0, scale=1.0, size=None):
+        return self.rng.normal(loc, scale, self._full(size, loc, scale))[self.rows]
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        return self.rng.uniform(low, high, self._full(size, low, high))[self.rows]
+
+    def random(self, size=None, dtype=np.float64):
+        return self.rng.random(self._full(size), dtype)[self.rows]
+
+    def integers(self, low, high=None, size=None, dtype=np.int64, endpoint=False):
+        return self.rng.integers(low, high, self._full(size, low, high), dtype, endpoint)[self.rows]
 
 
 #: The fewest episodes a controller is given once some are dropped: BLAS gives float32 products of

@@ -311,6 +311,10 @@ class SumoPedestrians(AgentModel):
         with np.errstate(invalid="ignore"):
             return (state.next_y - y) / state.scenario.dt, state
 
+    def take(self, state, rows):
+        """Never: the world steps every crossing it holds (the simulator keeps them all)."""
+        raise NotImplementedError("SUMO's world steps every crossing of its batch")
+
 
 _CURRENT: dict = {}
 
