@@ -242,3 +242,43 @@ def test_one_step_scores_of_a_multi_step_fit_cover_every_step_they_are_applied_a
     expected = conformal_rank(n, alpha) / (n + 1)
     assert abs(np.mean(joint) - expected) < 0.01, (np.mean(joint), expected)
     assert np.all(np.abs(np.mean(paper, axis=0) - expected) < 0.01), (np.mean(paper, axis=0), expected)
+
+
+def test_the_training_split_is_read_in_pieces_with_the_numbers_of_one_pass(monkeypatch):
+    """training_samples and residual_rms go through a split a few trajectories at a time (the whole
+    windows and residuals of 10000 trajectories at 9 agents are GB): the samples and the scales are
+    those of one pass over it, to the bit, and episodes that finished early keep their live steps only."""
+    from sparc import data
+    from sparc.conformal import ConformalCalibrator, HorizonCalibrator
+    from sparc.models import AuthorsScenario
+    from sparc.pipeline import training_samples
+
+    scenario = AuthorsScenario(pedestrians=2, reference_speed=None)
+    part = collect(scenario, 7, seed=3)
+    assert len(set(part.trajectories.length)) > 1  # episodes of several lengths
+    fitted = fit(scenario, FitConfig(horizon=4, train_trajectories=20, val_trajectories=5, cal_trajectories=10,
+                                     train=TrainConfig(epochs=1)))
+    whole = {"x": training_samples(part, 5, 4), "rms": data.residual_rms(fitted.predictor, part),
+             "rms1": data.residual_rms(fitted.predictor, part, one_step=True)}
+    monkeypatch.setattr(data, "CHUNK_TRAJECTORIES", 3)  # pieces of 3, 3 and 1 trajectories
+    x, y = training_samples(part, 5, 4)
+    windows, targets = part.horizon_windows(5, 4)
+    live = part.trajectories.valid()[:, :windows.shape[1]].reshape(-1)
+    np.testing.assert_array_equal(x, windows.reshape(-1, 5, windows.shape[3])[live])
+    np.testing.assert_array_equal(y, targets.reshape(len(live), -1, 2)[live])
+    np.testing.assert_array_equal(x, whole["x"][0])
+    for one_step, calibrator in ((False, HorizonCalibrator("horizon")), (True, ConformalCalibrator("paper"))):
+        made = calibrator.fit(data.residuals(fitted.predictor, part, one_step=one_step)).scales
+        np.testing.assert_array_equal(data.residual_rms(fitted.predictor, part, one_step=one_step), made)
+        np.testing.assert_array_equal(whole["rms1" if one_step else "rms"], made)
+
+
+def test_fit_scales_refuses_scales_of_another_shape_or_a_vanishing_one():
+    from sparc.conformal import ConformalCalibrator, HorizonCalibrator
+
+    with pytest.raises(ValueError, match=re.escape("rms must have shape (2); got (3, 2)")):
+        ConformalCalibrator("paper").fit_scales(np.ones((3, 2)))
+    with pytest.raises(ValueError, match=re.escape("rms must have shape (any, 2); got (2,)")):
+        HorizonCalibrator("horizon").fit_scales(np.ones(2))
+    with pytest.raises(ConfigError, match="must not vanish"):
+        HorizonCalibrator("horizon").fit_scales([[1.0, 0.0]])

@@ -202,7 +202,14 @@ class ConformalCalibrator:
     def fit(self, train_residuals) -> ConformalCalibrator:
         """Fix the scales ``s`` (root mean square of the training residuals per coordinate, and
         per horizon for multi-step residuals)."""
-        scales = np.sqrt(np.mean(self._residuals(train_residuals, "train_residuals") ** 2, axis=(0, 1, 2)))
+        return self.fit_scales(np.sqrt(np.mean(self._residuals(train_residuals, "train_residuals") ** 2,
+                                               axis=(0, 1, 2))))
+
+    def fit_scales(self, rms) -> ConformalCalibrator:
+        """Fix the scales to ``rms``, the training residuals' root mean square that :meth:`fit`
+        computes, made elsewhere (:func:`sparc.data.residual_rms`, without holding them all):
+        ``(2,)``, or ``(k, 2)`` for multi-step residuals."""
+        scales = as_array(rms, "rms", shape=(None, 2) if self.multi_step else (2,))
         if not np.all(scales > 0):
             raise ConfigError(f"training residuals must not vanish in any coordinate (or horizon); got RMS {scales}")
         self.scales = scales

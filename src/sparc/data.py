@@ -23,9 +23,13 @@ from sparc.scenarios import Scenario
 from sparc.simulation import Trajectories, simulate
 from sparc.tracks import advance_ages
 
-__all__ = ["TrajectoryDataset", "agent_ages", "agent_residuals", "agent_samples", "collect", "residuals"]
+__all__ = ["TrajectoryDataset", "agent_ages", "agent_residuals", "agent_samples", "collect", "residual_rms",
+           "residuals"]
 
 DATASET_VERSION = 1
+#: trajectories per piece where a pass over a split's windows need not hold them all at once
+#: (:meth:`TrajectoryDataset.chunks`): at 9 agents and 15 steps, 400 MB of targets
+CHUNK_TRAJECTORIES = 1000
 
 
 @dataclass
@@ -65,6 +69,16 @@ class TrajectoryDataset:
         targets = np.empty((len(z), starts, y.shape[2], horizon, 2))
         _horizon_samples(z, y, float(self.dt), windows, targets)
         return windows, targets
+
+    def chunks(self, size: int | None = None):
+        """``(slice, dataset)`` of the trajectories in consecutive pieces of at most ``size``
+        (default :data:`CHUNK_TRAJECTORIES`); an empty dataset is its one piece."""
+        size = check_positive_int(CHUNK_TRAJECTORIES if size is None else size, "size")
+        if not len(self):
+            yield slice(0, 0), self
+        for start in range(0, len(self), size):
+            rows = slice(start, min(start + size, len(self)))
+            yield rows, TrajectoryDataset(self.trajectories.take(rows), self.dt, self.scenario, self.agent)
 
     def split(self, sizes: dict[str, int], seed: int = 0) -> dict[str, "TrajectoryDataset"]:
         """Disjoint random subsets of whole trajectories, e.g. ``{"train": 900, "cal": 100}``."""
@@ -135,6 +149,23 @@ def residuals(predictor, dataset: TrajectoryDataset, *, one_step: bool = False) 
     # steps after an episode finished count nothing: a zero error never raises a sup score
     errors[~dataset.trajectories.valid()[:, :t]] = 0.0
     return errors
+
+
+def residual_rms(predictor, dataset: TrajectoryDataset, *, one_step: bool = False) -> np.ndarray:
+    """``sqrt(mean(e^2))`` over trajectories, steps and agents of ``e = residuals(predictor, dataset,
+    one_step=...)``: ``(2,)``, or ``(k, 2)`` for a :class:`sparc.prediction.HorizonPredictor`, the
+    scales of :meth:`sparc.conformal.ConformalCalibrator.fit` to the bit, from the residuals of
+    :meth:`TrajectoryDataset.chunks` (numpy sums leading axes row after row, so each piece's sum
+    starts from the last's) without holding them all (4 GB for 10000 trajectories at 9 agents and
+    15 steps)."""
+    total, count = None, 0
+    for _, part in dataset.chunks():
+        errors = residuals(predictor, part, one_step=one_step)
+        squares = np.square(errors, out=errors).reshape(-1, *errors.shape[3:])
+        if total is not None:
+            squares[0] += total
+        total, count = np.add.reduce(squares, axis=0), count + len(squares)
+    return np.sqrt(total / count)
 
 
 @kernel

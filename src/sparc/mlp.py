@@ -216,7 +216,8 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
         model.network = _MLP(history * features, config.hidden, 2 * targets.shape[1])
     net = model.network.train()
     generator = torch.Generator().manual_seed(seed)
-    backprop = _Backprop(net, min(config.batch_size, samples))
+    batch = min(config.batch_size, samples)
+    backprop = _Backprop(net, batch)
     val_buffers = backprop.buffers(len(xv)) if has_val else None  # reused by every epoch's validation
     optim = torch.optim.Adam(net.parameters(), lr=config.lr)
     sched = torch.optim.lr_scheduler.StepLR(optim, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
@@ -225,16 +226,16 @@ def train_mlp(inputs: np.ndarray, targets: np.ndarray, config: TrainConfig = Tra
     start = time.perf_counter()
     from tqdm.auto import trange
 
-    xs, ts = torch.empty_like(xt), torch.empty_like(tt)  # the shuffled copies, reused by every epoch
+    # each mini-batch gathered into the same two buffers (a shuffled copy of the whole set would
+    # hold its GB beside the set at 9 agents; the time is the same)
+    xs, ts = torch.empty(batch, xt.shape[1]), torch.empty(batch, tt.shape[1])
     for _ in trange(config.epochs, desc="train", disable=not progress, leave=False):
         order = torch.randperm(samples, generator=generator)
-        # one gather per epoch into the same memory (a fresh GB-sized copy each epoch costs its page
-        # faults, three quarters of the gather's time), then contiguous mini-batches
-        torch.index_select(xt, 0, order, out=xs)
-        torch.index_select(tt, 0, order, out=ts)
         total = 0.0
         for i in range(0, samples, config.batch_size):
-            xb, tb = xs[i:i + config.batch_size], ts[i:i + config.batch_size]
+            rows = order[i:i + config.batch_size]
+            xb = torch.index_select(xt, 0, rows, out=xs[:len(rows)])
+            tb = torch.index_select(tt, 0, rows, out=ts[:len(rows)])
             loss = backprop(xb, tb)
             optim.step()
             total += loss.item() * len(xb)

@@ -57,7 +57,7 @@ from sparc._validation import check_alpha, check_choice, check_positive, check_p
 from sparc.closed_loop import Certificate, ClosedLoopConfig, RecalibrationResult, certify, recalibrate
 from sparc.conformal import SCORES, AgentCalibrator, ConformalCalibrator, HorizonCalibrator, calibrator_from_dict
 from sparc.control import SPARCController
-from sparc.data import TrajectoryDataset, agent_samples, collect, residuals
+from sparc.data import TrajectoryDataset, agent_samples, collect, residual_rms, residuals
 from sparc.errors import ConfigError, FileFormatError
 from sparc.mlp import MLPPredictor, TrainConfig, train_mlp
 from sparc.prediction import ConstantVelocity, HorizonPredictor, PerAgentPredictor, Predictor
@@ -379,11 +379,20 @@ def collect_splits(scenario: Scenario | None, config: FitConfig, *, collection: 
 def training_samples(part: TrajectoryDataset, history: int, horizon: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """The samples of every step before its episode ended: windows ``(S, H, F)`` (float32) and
     the mean velocities over the next ``j = 1..k`` steps as ``N k`` outputs, ``(S, N k, 2)``."""
-    x, y = part.horizon_windows(history, horizon)
-    live = part.trajectories.valid()[:, :x.shape[1]].reshape(-1)
-    x = x.reshape(-1, *x.shape[2:])[live]
-    y = y.reshape(-1, *y.shape[2:])[live]
-    return x, y.reshape(len(y), -1, 2)
+    x = y = None
+    at = 0  # a piece of the split at a time: its windows and targets, then the live ones kept
+    for _, piece in part.chunks():
+        windows, targets = piece.horizon_windows(history, horizon)
+        keep = piece.trajectories.valid()[:, :windows.shape[1]].reshape(-1)
+        if x is None:  # as many samples as the split's live steps
+            total = int(part.trajectories.valid()[:, :windows.shape[1]].sum())
+            x = np.empty((total,) + windows.shape[2:], np.float32)
+            y = np.empty((total, targets.shape[2] * targets.shape[3], 2))
+        n = int(keep.sum())
+        x[at:at + n] = windows.reshape(-1, *windows.shape[2:])[keep]
+        y[at:at + n] = targets.reshape(len(keep), -1, 2)[keep]
+        at += n
+    return x, y
 
 
 def calibrate(predictor: Predictor, train: TrajectoryDataset, cal: TrajectoryDataset, *, horizon: int = 1,
@@ -394,13 +403,12 @@ def calibrate(predictor: Predictor, train: TrajectoryDataset, cal: TrajectoryDat
     are applied at every step; the multi-step ones the ``k``-step errors of every window, with the
     episodes' lengths (``"horizon_agent"``'s draws from ``seed``; :data:`POOLED` is
     ``"horizon_agent"`` length-weighted, for the pooled (step, agent) event)."""
-    one_step = residuals(predictor, train, one_step=True)
-    out = {s: ConformalCalibrator(s).fit(one_step) for s in SCORES}
+    rms = residual_rms(predictor, train, one_step=True)  # the training split fixes the scales only
+    out = {s: ConformalCalibrator(s).fit_scales(rms) for s in SCORES}
     if horizon > 1:
-        train_res = residuals(predictor, train)
-        out.update({s: HorizonCalibrator(s, seed=seed).fit(train_res) for s in HorizonCalibrator.SCORES})
-        out[POOLED] = HorizonCalibrator("horizon_agent", seed=seed, weighting="length").fit(train_res)
-        del train_res  # the training split's residuals only fix the scales
+        rms = residual_rms(predictor, train)
+        out.update({s: HorizonCalibrator(s, seed=seed).fit_scales(rms) for s in HorizonCalibrator.SCORES})
+        out[POOLED] = HorizonCalibrator("horizon_agent", seed=seed, weighting="length").fit_scales(rms)
     one_step = residuals(predictor, cal, one_step=True)  # every step the one-step regions are applied at
     for score in SCORES:
         out[score].conformalize(one_step)
