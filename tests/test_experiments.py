@@ -54,6 +54,43 @@ def test_report_files_and_results_contract(study):
     assert "the paper's claim" in table
 
 
+def test_the_episodes_gif_is_each_frame_of_a_full_draw(study, tmp_path):
+    """The GIF's frames are blitted (the still parts drawn once): one per recorded step and episode
+    at the stride, the same pixels as a full draw of that frame but for antialiasing at a few edges."""
+    import io
+
+    import numpy as np
+    from PIL import Image, ImageSequence
+
+    from sparc.studies.plotting import animate_episodes, pyplot
+
+    result, out = study
+    sims = {(s.controller["name"], s.controller["score"]): s for s in result.simulations}
+    runs = {"SPARC": sims[("sparc", "paper")], "Vanilla CBF": sims[("vanilla_cbf", None)]}
+    scenario, steps = PaperStudyConfig.default(**TINY).scenario, result.results["steps"]
+    path = animate_episodes(scenario, runs, [1, 3], tmp_path / "a.gif", stride=10)
+    frames = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(path))]
+    assert len(frames) == 2 * (steps // 10 + 1) and not np.array_equal(frames[0], frames[-1])
+    plt = pyplot()  # the last frame drawn whole: the figure of animate_episodes, every artist at once
+    drawn = {}
+    original = plt.close
+    plt.close = lambda fig: drawn.setdefault("fig", fig)
+    try:
+        animate_episodes(scenario, runs, [1, 3], tmp_path / "b.gif", stride=10)
+    finally:
+        plt.close = original
+    fig = drawn["fig"]
+    for artist in fig.findobj(lambda a: a.get_animated()):
+        artist.set_animated(False)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="rgba", dpi=fig.dpi)
+    plt.close(fig)
+    whole = np.frombuffer(buf.getvalue(), np.uint8).reshape(frames[-1].shape[0], frames[-1].shape[1], 4)[..., :3]
+    quantised = np.asarray(Image.fromarray(np.ascontiguousarray(whole)).quantize().convert("RGB")).astype(int)
+    differ = np.abs(quantised - frames[-1]).max(axis=2) > 16
+    assert differ.mean() < 1e-3, differ.mean()
+
+
 def test_same_seed_gives_identical_results(study, tmp_path):
     result, out = study
     run(PaperStudyConfig.default(**TINY, figures=False), out=tmp_path)

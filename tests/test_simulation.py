@@ -401,6 +401,8 @@ def test_draws_after_a_compaction_are_the_shards_and_other_draws_are_refused():
         draws.uniform(size=(3,))
     with pytest.raises(ShapeError, match="scalar parameters"):
         draws.normal(np.zeros(2), 1.0, (2,))
+    with pytest.raises(AttributeError, match="got 'exponential'"):
+        draws.exponential(1.0, (2,))
 
 
 def test_rows_to_act_keeps_live_episodes_open_windows_recorded_ones_and_a_minimum():

@@ -222,6 +222,11 @@ class _Draws:
     def integers(self, low, high=None, size=None, dtype=np.int64, endpoint=False):
         return self.rng.integers(low, high, self._full(size, low, high), dtype, endpoint)[self.rows]
 
+    def __getattr__(self, name: str):
+        raise AttributeError(f"once finished episodes are dropped, an agent model draws through standard_normal, "
+                             f"normal, uniform, random and integers; got {name!r} (a model drawing otherwise: make "
+                             "its take raise NotImplementedError, and every episode is stepped)")
+
 
 #: The fewest episodes a controller is given once some are dropped: BLAS gives float32 products of
 #: a handful of rows (1, 2, 7 here) that differ in the last bit from those rows in a larger batch,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +25,6 @@ def pyplot():
 
 def save_figure(fig, path) -> Path:
     """Write ``fig`` to ``path`` as PNG, atomically, and close it."""
-    import io
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=120, bbox_inches="tight")
@@ -163,11 +163,12 @@ def plot_training(training: dict, path):
 
 def animate_episodes(scenario, runs: dict, episodes, path, *, stride: int = 2, fps: int = 10):
     """GIF of ``episodes`` (recorded indices) side by side for each run in ``runs``: road, vehicle,
-    pedestrian, the region the controller used, and the vehicle's speed."""
+    pedestrian, the region the controller used, and the vehicle's speed. The still parts are drawn
+    once; each frame redraws the moving ones over them (blitting) and keeps the canvas's pixels."""
     plt = pyplot()
 
-    from matplotlib.animation import FuncAnimation, PillowWriter
     from matplotlib.patches import Circle, Rectangle
+    from PIL import Image
 
     names = list(runs)
     fig, axes = plt.subplots(1, len(names), figsize=(5.5 * len(names), 4.2), squeeze=False)
@@ -177,19 +178,19 @@ def animate_episodes(scenario, runs: dict, episodes, path, *, stride: int = 2, f
         _draw_road(ax, scenario)
         ax.set_xlim(x0, x1)
         ax.set_ylim(scenario.lane_y - 9, scenario.lane_y + 5)
-        veh = Circle((0, 0), scenario.d_safe, color="tab:blue", alpha=0.5)
-        ped = ax.plot([], [], "o", color="tab:red")[0]
-        box = Rectangle((0, 0), 0, 0, fill=False, color="tab:orange", lw=1.5)
+        veh = Circle((0, 0), scenario.d_safe, color="tab:blue", alpha=0.5, animated=True)
+        ped = ax.plot([], [], "o", color="tab:red", animated=True)[0]
+        box = Rectangle((0, 0), 0, 0, fill=False, color="tab:orange", lw=1.5, animated=True)
         ax.add_patch(veh)
         ax.add_patch(box)
-        text = ax.text(x0 + 0.5, scenario.lane_y + 4, "", fontsize=8, va="top")
+        text = ax.text(x0 + 0.5, scenario.lane_y + 4, "", fontsize=8, va="top", animated=True)
         artists.append((veh, ped, box, text))
     steps = scenario.steps
-    frames = [(e, t) for e in episodes for t in range(0, steps + 1, stride)]
-
-    def update(frame):
-        e, t = frame
-        out = []
+    fig.canvas.draw()  # the still parts (animated artists are left out)
+    still = fig.canvas.copy_from_bbox(fig.bbox)
+    frames = []
+    for e, t in ((e, t) for e in episodes for t in range(0, steps + 1, stride)):
+        fig.canvas.restore_region(still)
         for (veh, ped, box, text), name in zip(artists, names):
             sim = runs[name]
             tr = sim.trajectories
@@ -208,16 +209,14 @@ def animate_episodes(scenario, runs: dict, episodes, path, *, stride: int = 2, f
             slower = speed < np.hypot(*tr.vehicle_velocity[e, 0]) - 1e-6
             state = "COLLISION" if 0 <= hit <= t else ("braking" if slower else "")
             text.set_text(f"{name}  episode {e}  t={t * scenario.dt:.1f}s  v={speed:.1f} m/s  {state}")
-            out += [veh, ped, box, text]
-        return out
-
-    anim = FuncAnimation(fig, update, frames=frames, blit=False)
-    tmp = Path(path).with_suffix(".tmp.gif")
-    anim.save(tmp, writer=PillowWriter(fps=fps))
+            for artist in sorted((veh, ped, box, text), key=lambda a: a.get_zorder()):  # as a full draw does
+                artist.axes.draw_artist(artist)
+        rgba = Image.frombuffer("RGBA", fig.canvas.get_width_height(), bytes(fig.canvas.buffer_rgba()))
+        frames.append(rgba.convert("RGB"))  # opaque: RGB frames quantise to a GIF's palette better
     plt.close(fig)
-    data = tmp.read_bytes()
-    tmp.unlink()
-    return atomic_write_bytes(path, data)
+    buf = io.BytesIO()
+    frames[0].save(buf, format="GIF", save_all=True, append_images=frames[1:], duration=int(1000 / fps), loop=0)
+    return atomic_write_bytes(path, buf.getvalue())
 
 
 def plot_shadow_clip(result, data, path, clip: str | None = None) -> Path:
