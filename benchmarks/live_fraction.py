@@ -11,7 +11,7 @@ passes, what stepping only live rows could still save. Run it on older code besi
 (``git worktree add /tmp/old REV; PYTHONPATH=/tmp/old/src python benchmarks/live_fraction.py``) to
 compare::
 
-    python benchmarks/live_fraction.py [--episodes 5000]
+    python benchmarks/live_fraction.py [--episodes 5000] [--counts 1,3,9] [--bisections 8]
 """
 
 from __future__ import annotations
@@ -32,7 +32,10 @@ from sparc.simulation import simulate
 #: the passes over every row, by the function that does them (file suffix, name)
 PASSES = {"agent model": ("social_force.py", "step"), "system step": ("systems.py", "step"),
           "collision test": ("scenarios.py", "collided"), "history window": ("prediction.py", "push"),
-          "tally": ("metrics.py", "step"), "controller": ("control.py", "act")}
+          "tally": ("metrics.py", "step"), "controller": ("control.py", "act"),
+          "its path filter": ("safety.py", "__call__")}
+#: the passes of the controller, which acts on the rows that can still change a result only
+CONTROLLER = ("controller", "its path filter")
 
 
 def profile(scenario, controller, episodes: int) -> tuple[float, float, int, int, dict]:
@@ -71,18 +74,23 @@ def profile(scenario, controller, episodes: int) -> tuple[float, float, int, int
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=5000)
+    parser.add_argument("--counts", default="1,3,9", help="pedestrian counts (default 1,3,9)")
+    parser.add_argument("--bisections", type=int, default=PathFilter.bisections,
+                        help="the path filter's bisections on the margin where no input keeps d_safe (default "
+                             f"{PathFilter.bisections}; 0 shows what the bisection costs)")
     args = parser.parse_args(argv)
     print(f"{'N':>2} {'controller':10} {'shard s':>7} {'steps':>5} {'rows stepped':>12} {'live %':>6} "
           + " ".join(f"{k:>15}" for k in PASSES) + f" {'on dead rows s':>14}")
-    for n in (1, 3, 9):
+    for n in (int(c) for c in args.counts.split(",")):
         scenario = AuthorsScenario(pedestrians=n)
         fitted = fit(scenario, FitConfig(horizon=15, train_trajectories=300, val_trajectories=50, cal_trajectories=500,
                                          train=TrainConfig(epochs=5)),
                      collection=AuthorsScenario(pedestrians=n, reference_speed=None))
-        sparc = fitted.controller("horizon_agent", 0.15, PathFilter(system=scenario.system, d_safe=scenario.d_safe))
+        sparc = fitted.controller("horizon_agent", 0.15, PathFilter(system=scenario.system, d_safe=scenario.d_safe,
+                                                                  bisections=args.bisections))
         for name, controller in (("reference", ReferenceController()), ("sparc", sparc)):
             seconds, live, loops, rows, times = profile(scenario, controller, args.episodes)
-            every_row = sum(v for k, v in times.items() if k != "controller")
+            every_row = sum(v for k, v in times.items() if k not in CONTROLLER)
             print(f"{n:2d} {name:10} {seconds:7.3f} {loops:5d} {rows:12d} {100 * live:6.1f} "
                   + " ".join(f"{times.get(k, 0.0):14.2f}s" for k in PASSES) + f" {(1 - live) * every_row:14.2f}")
     return 0
